@@ -1,29 +1,41 @@
-"""Proximal point outer loop for a positive semidefinite (singular) P.
+"""Proximal outer loop for a positive semidefinite (singular) P.
 
 The problem min 1/2 x'Px + q'x s.t. Ax = b, lb <= x <= ub with a singular P
 has no strictly convex dual to run the partitioning iteration on. The
-proximal point method replaces it by a sequence of strictly convex ones,
+proximal method of multipliers replaces it by a sequence of strictly convex
+subproblems around (x_k, y_k),
 
-    x_{k+1} = argmin 1/2 x'Px + q'x + rho/2 |x - x_k|^2   (same constraints),
+    min 1/2 x'Px + q'x + rho/2 |x - x_k|^2 + 1/(2 delta) |v|^2 + y_k'v
+    s.t.  Ax - v = b,  lb <= x <= ub,
 
-each solved exactly by :func:`solve_dual` warm-started from the previous
-partition (so that, once the partition settles, a subproblem costs one
-Newton step). The iterates converge to a solution of the original problem
-(Rockafellar 1976); the multipliers of the last subproblem are exact for it,
-and the original problem's stationarity residual is rho |x_{k+1} - x_k|.
+whose dual is d(y) - delta/2 |y - y_k|^2: its Schur complement is
+S + delta I, nonsingular however degenerate the vertex (an LP vertex with
+fewer free variables than rows made S singular, and the dual iteration of the
+plain proximal point subproblem grew y until rounding stopped it).
 
-Two things make the final answer exact rather than approximately optimal:
+The subproblems are solved by :func:`solve_dual` in a *working form* with a
+diagonal P (see :class:`Lift`): a dense P = floor I + L L' becomes curvature
+``floor`` on its curved variables plus the rows L'x - w = 0 with curvature 1
+on w, so the inner minimiser is a clip and the Schur complement has
+m + rank(L) rows, instead of a Cholesky of P_FF at every block pivot. Each
+subproblem is solved only to a fraction of the outer residual (an inexact
+proximal method), warm-started from the previous partition.
 
-* the loop stops on the *original* problem's relative KKT residuals, at the
-  level the definite path reaches (``Settings.tol``);
-* once the partition repeats, the KKT system of the original problem on that
-  partition is solved directly (augmented form; singular P is fine as long as
-  the solution is unique on the partition). When its answer keeps every bound
-  and multiplier sign, it is the solution to rounding error.
+What makes the final answer exact is the *polish*: the KKT system of the
+original problem on an identified partition, solved nearest the iterate
+(regularised iterative refinement, so that where x or y is not unique on the
+partition the iterate's components are kept). It is tried once the partition
+repeats, on the partition with near-bound variables snapped to their bound
+once the residual is small, and on the converged iterate. Whatever produced
+it, a point is returned only if the original problem's relative KKT
+residuals (``_residuals.kkt_point`` plus the signs of z) are below
+``Settings.tol``.
 
 A problem that is unbounded below shows as iterates moving by a constant step
 d with Pd = 0, Ad = 0, q'd < 0 and d in the recession cone of the box: that d
-is returned as a certificate, status ``dual_infeasible``.
+is returned as a certificate, status ``dual_infeasible``. An infeasible one
+shows as y moving along a Farkas direction: y_{k+1} - y_k (or -v) is returned
+when it proves min over the box of w'Ax > w'b, status ``primal_infeasible``.
 """
 
 from __future__ import annotations
@@ -32,21 +44,25 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse as spa
+import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
-from ._active_set import Result, Settings, solve_dual
+from ._active_set import CERTIFICATE_MARGIN, Result, Settings, solve_dual
 from ._box import Partition
 from ._kkt import clip_to_box, partition_system, solve_augmented, weighted_gram
 from ._residuals import kkt_point
 from ._validation import SINGULAR_TOL, BoxQP
 
-# rho relative to the largest curvature of P (1 when P = 0). The first
+# rho relative to the largest curvature of the working form (max P_ii for a
+# diagonal P, at least 1 for a lifted dense one, 1 when P = 0). The first
 # subproblems are well conditioned; rho then drops while the residual does
 # not contract fast, down to a floor that keeps the subproblems' Schur
 # complements within double precision.
 RHO_START = 1e-2
 RHO_DECREASE = 10.0
 RHO_MIN = 1e-8
+# Dual steps of a subproblem above which rho is kept.
+CHEAP_SUBPROBLEM = 10
 # Residual ratio between outer iterations below which rho is kept.
 FAST_CONTRACTION = 0.1
 MAX_OUTER = 200
@@ -62,6 +78,25 @@ MAX_RETREATS = 3
 # within ROUNDING_FLOOR * tol (seen: 1.07e-12 at tol = 1e-12), else "stalled".
 STALL_ITERATIONS = 5
 ROUNDING_FLOOR = 100.0
+# Absolute row tolerance of a subproblem: INNER_ABS times the outer residual
+# (between tol and INNER_MAX) times the largest row term.
+INNER_ABS = 0.1
+INNER_MAX = 1e-6
+# Residual below which polish is tried on the snapped partition, and the
+# distance to a bound (relative to max |x|) that counts as at the bound.
+POLISH_BELOW = 1e-6
+NEAR_BOUND = 1e-9
+# Residual of a row, relative to the largest row term, that rounding explains.
+ROW_ROUNDING = 1e-12
+# Regularisation of the refined polish (relative to max |K|), its steps, and
+# the residual (relative to the largest term) at which it stops.
+REFINE_EPS = 1e-8
+REFINE_STEPS = 20
+REFINE_TOL = 1e-14
+# Proximal weight of the multipliers relative to rho.
+DELTA = 1.0
+# Above this many entries the lifted rows of a dense P are built sparse.
+LIFT_DENSE_ENTRIES = 4_000_000
 
 
 def solve_proximal(
@@ -88,9 +123,17 @@ def solve_proximal(
         The result, in the shape :func:`solve_dual` returns, and extras:
         ``proximal_iterations`` and the final ``rho``.
     """
-    scale = _curvature_scale(qp)
-    rho = RHO_START * scale
     anchor = np.clip(np.zeros(qp.n) if x0 is None else x0, qp.lb, qp.ub)
+    if seed is not None:
+        # A warm start on the right partition needs no proximal step at all.
+        seeded = _polish_seed(qp, anchor, seed, settings)
+        if seeded is not None:
+            return seeded, {"proximal_iterations": 0, "rho": 0.0}
+    work, lift = working_form(qp)
+    seed, anchor = lift.seed(seed), lift.point(anchor)
+    y_anchor = np.zeros(qp.m)
+    scale = _curvature_scale(work)
+    rho = RHO_START * scale
     part = seed
     inner = 0
     safeguards: set = set()
@@ -99,46 +142,65 @@ def solve_proximal(
     stalls = 0
     best: tuple | None = None
     for k in range(1, MAX_OUTER + 1):
-        sub = solve_dual(_shifted(qp, rho, anchor), settings, part)
+        inner_settings = _inner_settings(qp, settings, anchor[: qp.n], previous_res)
+        sub = solve_dual(
+            _subproblem(work, lift, rho, anchor, DELTA * rho, y_anchor), inner_settings, part
+        )
         inner += sub.iterations
         safeguards.update(sub.safeguards)
         info = {"proximal_iterations": k, "rho": rho}
-        if sub.status == "primal_infeasible":
-            return dataclasses.replace(sub, iterations=inner), info
         if sub.status != "optimal":
             # Rounding floor of a badly conditioned subproblem: a larger rho
             # is better conditioned and still converges.
             retreats += 1
             if retreats > MAX_RETREATS:
                 break
-            rho = min(rho * RHO_DECREASE**2, RHO_START * scale)
+            rho *= RHO_DECREASE**2
             continue
         x, y, new_part = sub.x, sub.y, sub.partition
-        res = _residual(qp, x, y, new_part)
-        stalls = 0 if best is None or res < 0.5 * best[0] else stalls + 1
+        point = lift.back(x, y, new_part)
+        res = _residual(qp, *point)
+        # While rho can still decrease, a flat residual is the iterates still
+        # travelling (an LP-like variable crosses its box in steps of its
+        # reduced cost over rho): only at the floor is it rounding.
+        floor = rho <= RHO_MIN * scale
+        stalls = 0 if best is None or res < 0.5 * best[0] or not floor else stalls + 1
         if best is None or res < best[0]:
-            best = (res, x, y, new_part)
-        if res <= settings.tol:
-            return _done(x, y, new_part, inner, k, safeguards, res), info
-        if part is not None and np.array_equal(new_part.free, part.free):
-            polished = _polish(qp, x, new_part)
+            best = (res, *point)
+        repeated = part is not None and np.array_equal(new_part.free, part.free)
+        converged = res <= settings.tol
+        for candidate in _polish_partitions(qp, point[0], point[2], repeated or converged, res):
+            polished = _polish(qp, point[0], candidate, point[1])
             if polished is not None:
                 px, py = polished
-                pres = _residual(qp, px, py, new_part)
-                if pres <= settings.tol:
+                pres = _residual(qp, px, py, candidate)
+                # A converged iterate is exact only to tol: its polish, when
+                # better, is exact to rounding.
+                if pres <= settings.tol and pres < res:
                     safeguards.add("exact_polish")
-                    return _done(px, py, new_part, inner, k, safeguards, pres), info
-        ray = _recession_direction(qp, x - anchor)
+                    return _done(px, py, candidate, inner, k, safeguards, pres), info
+        if converged:
+            return _done(*point, inner, k, safeguards, res), info
+        ray = _recession_direction(qp, (x - anchor)[: qp.n])
         if ray is not None:
             return Result(
                 "dual_infeasible", None, None, inner, None, sorted(safeguards), ray
             ), info
+        cert = _farkas(qp, point[1] - y_anchor)
+        if cert is None:
+            cert = _farkas(qp, -x[lift.slacks])
+        if cert is not None:
+            return Result(
+                "primal_infeasible", None, None, inner, None, sorted(safeguards), cert
+            ), info
         if stalls >= STALL_ITERATIONS:
             break
-        if res > FAST_CONTRACTION * previous_res:
+        # A subproblem that took many dual steps is still moving the
+        # partition: a smaller rho would only give the next one more pieces.
+        if res > FAST_CONTRACTION * previous_res and sub.iterations <= CHEAP_SUBPROBLEM:
             rho = max(rho / RHO_DECREASE, RHO_MIN * scale)
         previous_res = res
-        anchor, part = x, new_part
+        anchor, part, y_anchor = x, new_part, point[1]
     info = {"proximal_iterations": k, "rho": rho}
     if best is not None and best[0] <= ROUNDING_FLOOR * settings.tol:
         res, x, y, new_part = best
@@ -147,6 +209,221 @@ def solve_proximal(
     status = "max_iter" if k == MAX_OUTER and retreats <= MAX_RETREATS else "stalled"
     residual = best[0] if best is not None else np.inf
     return Result(status, None, None, inner, None, sorted(safeguards), residual=residual), info
+
+
+def _polish_seed(
+    qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings
+) -> Result | None:
+    """The exact KKT solution on the seeded partition, if it meets ``tol``."""
+    part = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
+    x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
+    polished = _polish(qp, x, part)
+    if polished is None:
+        return None
+    px, py = polished
+    res = _residual(qp, px, py, part)
+    if res > settings.tol:
+        return None
+    return _done(px, py, part, 0, 0, {"exact_polish"}, res)
+
+
+def _polish_partitions(
+    qp: BoxQP, x: np.ndarray, part: Partition, repeated: bool, res: float
+) -> list[Partition]:
+    """Partitions on which to try the exact KKT solve of the original problem.
+
+    The iterate's own partition once it repeats; and, once the residual is
+    small, the partition with every free variable within rounding of a bound
+    (relative to max |x|) fixed there. At a degenerate vertex the free set
+    flips between such variables from one subproblem to the next and never
+    repeats; fixing them also makes the KKT system square. A wrong guess
+    costs one solve: the answer must still meet ``tol``.
+    """
+    candidates = [part] if repeated else []
+    if res > POLISH_BELOW:
+        return candidates
+    near = NEAR_BOUND * max(1.0, float(np.abs(x).max(initial=0.0)))
+    lower = part.lower | (part.free & (x <= qp.lb + near))
+    upper = (part.upper | (part.free & (x >= qp.ub - near))) & ~lower
+    snapped = Partition(lower, upper)
+    if not repeated or not np.array_equal(snapped.free, part.free):
+        candidates.append(snapped)
+    return candidates
+
+
+def _inner_settings(qp: BoxQP, settings: Settings, x: np.ndarray, res: float) -> Settings:
+    """Settings of a subproblem: an absolute row tolerance at the outer loop's scale.
+
+    The outer loop measures the primal residual against the largest row term
+    (``kkt_point``), so a subproblem needs no finer absolute accuracy than a
+    fraction of the outer residual ``res`` reached so far (an inexact
+    proximal point method; the exact answer comes from the final polish).
+    A relative row test alone cannot be met: a row whose variables all sit
+    within rounding of a bound at 0 has terms of 1e-30, and x = anchor - c/rho
+    carries the rounding of c amplified by 1/rho (the subproblem then ends
+    ``stalled``). The answer is still accepted only on the original problem's
+    residuals at ``tol``.
+    """
+    A = qp.A
+    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
+    target = min(max(res, settings.tol), INNER_MAX)
+    eps_abs = max(settings.eps_abs, INNER_ABS * target * size)
+    return dataclasses.replace(settings, eps_abs=eps_abs)
+
+
+@dataclasses.dataclass
+class Lift:
+    """The working form of the problem: diagonal curvature, elastic rows.
+
+    Variables (x, w, v) and rows [A 0 -I; L' -I 0] (x, w, v) = (b, 0):
+
+    * w = L' x with P = L L' (``factor`` is L' on the columns ``curved``,
+      the rows of P that are not zero): 1/2 |w|^2 = 1/2 x'Px, so P becomes
+      diagonal (0 on x, 1 on w; no w when P is already diagonal);
+    * v = A x - b is the elastic slack of the equality rows. A subproblem
+      gives it the curvature 1/delta and the linear term y_k, which makes its
+      dual d(y) - delta/2 |y - y_k|^2: the proximal method of multipliers.
+      Its Schur complement is S + delta I, nonsingular on every partition,
+      however degenerate the vertex.
+
+    The multipliers of the first m rows are those of the original problem.
+    """
+
+    n: int
+    m: int
+    curved: np.ndarray
+    factor: np.ndarray
+
+    @property
+    def rank(self) -> int:
+        return self.factor.shape[0]
+
+    @property
+    def slacks(self) -> slice:
+        return slice(self.n + self.rank, self.n + self.rank + self.m)
+
+    def point(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, self.factor @ x[self.curved], np.zeros(self.m)])
+
+    def seed(self, part: Partition | None) -> Partition | None:
+        if part is None:
+            return None
+        none = np.zeros(self.rank + self.m, dtype=bool)
+        return Partition(np.concatenate([part.lower, none]), np.concatenate([part.upper, none]))
+
+    def back(self, x: np.ndarray, y: np.ndarray, part: Partition) -> tuple:
+        n = self.n
+        return x[:n], y[: self.m], Partition(part.lower[:n], part.upper[:n])
+
+
+def working_form(qp: BoxQP) -> tuple[BoxQP, Lift]:
+    """The problem in the variables of :class:`Lift`, and how to map back.
+
+    The dual iteration on a diagonal P clips instead of solving a box QP by
+    pivoting, and its Schur complement has m + rank(P) rows whatever n is: on
+    LP-like problems (most rows of P zero) that is far cheaper than the dense
+    path's Cholesky of P_FF at every pivot.
+    """
+    n, m = qp.n, qp.m
+    if qp.diag is not None:
+        curved, factor, curvature = np.zeros(0, dtype=int), np.zeros((0, 0)), qp.diag
+    else:
+        curved, factor, floor = _factor(qp.P)
+        curvature = np.zeros(n)
+        curvature[curved] = floor
+    r = factor.shape[0]
+    L_rows = np.zeros((r, n))
+    L_rows[:, curved] = factor
+    # The rows of L' are dense: a sparse product A diag(w) A' over them costs
+    # more than the dense one (and dense rows allow rank updates of S).
+    sparse = spa.issparse(qp.A) if r == 0 else (m + r) * (n + r + m) > LIFT_DENSE_ENTRIES
+    if sparse:
+        A = spa.bmat(
+            [
+                [spa.csr_matrix(qp.A), spa.csr_matrix((m, r)), -spa.eye(m)],
+                [spa.csr_matrix(L_rows), -spa.eye(r), spa.csr_matrix((r, m))],
+            ],
+            format="csr",
+        )
+    else:
+        A = np.block(
+            [
+                [qp.A.toarray() if spa.issparse(qp.A) else qp.A, np.zeros((m, r)), -np.eye(m)],
+                [L_rows, -np.eye(r), np.zeros((r, m))],
+            ]
+        )
+    free = np.full(r + m, np.inf)
+    work = BoxQP(
+        np.concatenate([curvature, np.ones(r), np.ones(m)]),
+        None,
+        np.concatenate([qp.q, np.zeros(r + m)]),
+        A,
+        np.concatenate([qp.b, np.zeros(r)]),
+        np.concatenate([qp.lb, -free]),
+        np.concatenate([qp.ub, free]),
+        qp.has_lb,
+        qp.has_ub,
+        singular=True,
+    )
+    return work, Lift(n, m, curved, factor)
+
+
+def _factor(P) -> tuple[np.ndarray, np.ndarray, float]:
+    """(curved, L', floor) with P = floor I + L L' on the rows that are not zero.
+
+    ``floor`` is the smallest eigenvalue of that block: the curved variables
+    keep it as their own (diagonal) curvature, so that only the rest of P goes
+    through the rows L' x - w = 0. A variable without curvature of its own
+    makes the subproblems' dual far more piecewise (x = anchor - c / rho).
+    """
+    if spa.issparse(P):
+        curved = np.flatnonzero(abs(P).max(axis=1).toarray().ravel() > 0.0)
+        block = P.tocsr()[curved][:, curved].toarray()
+    else:
+        curved = np.flatnonzero(np.abs(P).max(axis=1) > 0.0)
+        block = P[np.ix_(curved, curved)]
+    lam, V = np.linalg.eigh(block)
+    top = float(lam.max(initial=0.0))
+    floor = float(lam.min()) if lam.size else 0.0
+    floor = floor if floor > SINGULAR_TOL * top else 0.0
+    # Eigenvalues at the level validation calls rounding noise are dropped.
+    keep = lam - floor > SINGULAR_TOL * top
+    return curved, np.sqrt(lam[keep] - floor)[:, None] * V[:, keep].T, floor
+
+
+def _subproblem(
+    work: BoxQP, lift: Lift, rho: float, anchor: np.ndarray, delta: float, y_anchor: np.ndarray
+) -> BoxQP:
+    """Proximal terms rho/2 |(x, w) - anchor|^2 and delta/2 |y - y_anchor|^2."""
+    sub = _shifted(work, rho, anchor)
+    diag, q = sub.diag.copy(), sub.q.copy()
+    diag[lift.slacks] = 1.0 / delta
+    q[lift.slacks] = y_anchor
+    return dataclasses.replace(sub, diag=diag, q=q)
+
+
+def _farkas(qp: BoxQP, w: np.ndarray) -> np.ndarray | None:
+    """w scaled to unit max-norm if min over the box of w'Ax exceeds w'b, else None.
+
+    The same test as the dual iteration's certificates: entries of A'w at
+    rounding level count as zero, and the margin must beat rounding.
+    """
+    size = float(np.max(np.abs(w), initial=0.0))
+    if not np.isfinite(size) or size == 0.0:
+        return None
+    w = w / size
+    A = qp.A
+    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    v = A.T @ w
+    v = np.where(np.abs(v) <= 1e-13 * (absA.T @ np.abs(w)), 0.0, v)
+    with np.errstate(invalid="ignore"):
+        terms = v * np.where(v > 0.0, qp.lb, np.where(v < 0.0, qp.ub, 0.0))
+    if not np.isfinite(terms).all():
+        return None
+    gap = terms.sum() - w @ qp.b
+    scale = np.abs(terms).sum() + np.abs(w) @ np.abs(qp.b)
+    return w if scale > 0.0 and gap > CERTIFICATE_MARGIN * scale else None
 
 
 def _done(x, y, part, inner, k, safeguards, res) -> Result:
@@ -190,31 +467,106 @@ def _residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition) -> float
     return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
 
 
-def _polish(qp: BoxQP, x: np.ndarray, part: Partition) -> tuple | None:
+def _polish(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None
+) -> tuple | None:
     """KKT solution of the original problem on a partition, or None.
 
     Solves [[P_FF, A_F'], [A_F, 0]] [x_F; y] = [-q_F - P_FB x_B; b - A_B x_B].
-    None when that system is singular (the solution is not unique on the
+    A row with no free variable (common at a degenerate vertex) makes that
+    system singular; it is left out when x_B already satisfies it to
+    rounding, and its multiplier is kept from ``y`` (the iterate's). None
+    when the system is singular otherwise (the solution is not unique on the
     partition) or its answer leaves the box.
     """
     free = part.free
     if not free.any():
         return None
     x = x.copy()
-    A = qp.A
-    blocks = partition_system(qp.diag, qp.P, qp.q, A, qp.b, x, free)
-    try:
-        if qp.diag is not None:
-            solved = _solve_diagonal(qp.diag, A, free, -qp.q, blocks[3])
-        else:
-            solved = solve_augmented(*blocks)
-    except (ValueError, np.linalg.LinAlgError):
-        return None
+    x[~free] = np.where(part.lower, qp.lb, qp.ub)[~free]
+    A, b = qp.A, qp.b
+    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    live = np.asarray(absA[:, free].sum(axis=1)).ravel() > 0.0
+    if not live.all():
+        if y is None:
+            return None
+        # Measured like the final primal residual: against the largest row term.
+        dead = ~live
+        size = max(1.0, float((absA @ np.abs(x) + np.abs(b)).max(initial=0.0)))
+        if (np.abs(A[dead] @ x - b[dead]) > ROW_ROUNDING * size).any():
+            return None
+        A, b = A[live], b[live]
+    blocks = partition_system(qp.diag, qp.P, qp.q, A, b, x, free)
+    solved = None
+    if y is not None:
+        # Nearest the iterate first: where y is not unique on the partition
+        # (degenerate vertex), a least-squares y can flip the signs of z.
+        start = np.concatenate([x[free], y[live] if not live.all() else y])
+        solved = _refined_solve(*blocks, start)
+    # Without an iterate, or for a diagonal P (the elimination is cheap), the
+    # direct solve; after a failed refinement, its dense least squares would
+    # cost far more and could only find a y less trustworthy.
+    if solved is None and (y is None or qp.diag is not None):
+        try:
+            if qp.diag is not None:
+                solved = _solve_diagonal(qp.diag, A, free, -qp.q, blocks[3])
+            else:
+                solved = solve_augmented(*blocks)
+        except (ValueError, np.linalg.LinAlgError):
+            solved = None
     if solved is None:
         return None
-    x[free], y = solved
+    x[free], y_live = solved
+    if live.all():
+        y = y_live
+    else:
+        y = y.copy()
+        y[live] = y_live
     x = clip_to_box(x, qp.lb, qp.ub)
     return None if x is None else (x, y)
+
+
+def _refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndarray):
+    """The solution of a singular but consistent KKT system nearest ``start``.
+
+    At a degenerate vertex, or on a face of optimal solutions, the augmented
+    system of the partition is singular: x_F (or y) is not unique, and the
+    least-squares solution can lie far from the iterate, outside the box.
+    Iterative refinement with the quasi-definite [[H + eps I, A'], [A, -eps I]]
+    is the proximal point method on the linear system: it converges to a
+    solution when one exists and leaves the null-space components of
+    ``start`` (the current iterate) where they are. Returns (x_F, y), or None
+    when the residual does not reach rounding level.
+    """
+    k, m = top.shape[0], bottom.shape[0]
+    H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
+    A_F = spa.csc_matrix(A_F)
+    K = spa.bmat([[H, A_F.T], [A_F, spa.csc_matrix((m, m))]], format="csc")
+    absK = abs(K)
+    eps = REFINE_EPS * max(1.0, float(absK.max()))
+    shift = spa.diags(np.concatenate([np.full(k, eps), np.full(m, -eps)]))
+    try:
+        lu = spla.splu(spa.csc_matrix(K + shift))
+    except RuntimeError:
+        return None
+    rhs = np.concatenate([top, bottom])
+    sol, best, best_error = start.copy(), None, np.inf
+    for _ in range(REFINE_STEPS):
+        residual = rhs - K @ sol
+        size = max(1.0, float((absK @ np.abs(sol) + np.abs(rhs)).max(initial=0.0)))
+        error = float(np.abs(residual).max(initial=0.0)) / size
+        # Past REFINE_TOL, refine on to the rounding floor: the duality gap
+        # of the answer sums terms far larger than the residual.
+        if error > 0.5 * best_error and best_error <= REFINE_TOL:
+            break
+        if error < best_error:
+            best, best_error = sol, error
+        sol = sol + lu.solve(residual)
+        if not np.isfinite(sol).all():
+            break
+    if best is None or best_error > REFINE_TOL:
+        return None
+    return best[:k], best[k:]
 
 
 def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom: np.ndarray):

@@ -147,6 +147,21 @@ def test_warm_start_from_the_solution():
     np.testing.assert_allclose(warm.obj, cold.obj, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.skipif("highs" not in qpsolvers.available_solvers, reason="needs HiGHS")
+def test_linear_program_16x11_matches_highs():
+    # Formerly a known stall (issue 5): with 11 rows and 16 variables most
+    # partitions leave A_F rank deficient, and the dual iteration of the
+    # subproblem grew its multipliers until rounding stopped it.
+    problem = psd_problem(0, 16, 11, 0, False, infinite=0.0)
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    assert qpsolvers_kkt_rel(sol) <= 1e-12
+    peer = qpsolvers.solve_problem(problem, solver="highs")
+    assert peer.found
+    np.testing.assert_allclose(sol.x, peer.x, atol=1e-9)
+    assert abs(problem.q @ sol.x - problem.q @ peer.x) <= 1e-12 * max(1.0, abs(problem.q @ peer.x))
+
+
 def test_slightly_indefinite_P_is_a_clear_error():
     # VALUES (Maros-Meszaros) has an eigenvalue of -1.3e-5.
     P = np.diag([1.0, -1.3e-5, 1.0])
