@@ -5,9 +5,9 @@
 1. Muscle instances (seed size 508 x 30; MyoSuite full body; OpenSim-sized
    90 x 17 and MyoSuite legs): median time of ``qpsolvers.solve_problem`` for
    partition and each peer at high-accuracy settings, on the same Problem
-   objects, calls interleaved. Prints t_peer / t_partition (above 1: partition
-   is faster), the geometric mean against the fastest peer, and the slowest
-   comparison (partition must never be slower).
+   objects, solvers taking turns problem by problem. Prints t_peer /
+   t_partition (above 1: partition is faster), the geometric mean against the
+   fastest peer, and the slowest comparison (partition must never be slower).
 2. The linear-algebra limit: one Schur complement build, its Cholesky
    factorisation and one solve (numpy/scipy), on the same instance.
 3. A smooth 100 Hz motion of a 508-muscle model whose moment arms change with
@@ -16,7 +16,7 @@
 4. Peak memory (tracemalloc) of a 5,000-muscle x 100-torque solve.
 
 Timing is wall time on a shared machine: ratios are what count, and they are
-measured in one process with the solvers interleaved.
+measured in one process, the solvers taking turns problem by problem.
 """
 
 from __future__ import annotations
@@ -34,9 +34,10 @@ from . import environment, solvers
 from .corpora.synthetic import moment_arm_matrix, muscle_problem
 
 
-def _problem(A, T, lb, ub) -> qpsolvers.Problem:
+def _problem(A, T, lb, ub, P=None) -> qpsolvers.Problem:
     n = A.shape[1]
-    return qpsolvers.Problem(2.0 * np.eye(n), np.zeros(n), A=A, b=T, lb=lb, ub=ub)
+    P = 2.0 * np.eye(n) if P is None else P
+    return qpsolvers.Problem(P, np.zeros(n), A=A, b=T, lb=lb, ub=ub)
 
 
 def instances() -> dict[str, list[qpsolvers.Problem]]:
@@ -66,15 +67,23 @@ def instances() -> dict[str, list[qpsolvers.Problem]]:
 
 
 def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
-    """Median time per problem and solver (seconds); NaN where a solver failed."""
+    """Median time per problem and solver (seconds); NaN where a solver failed.
+
+    Problem by problem, each solver makes one untimed call and then
+    ``repeats`` timed calls in a row. Interleaving single calls would charge
+    each solver for the others' leftovers: some peers leave worker threads
+    spinning after they return (HiGHS, for one), which on a 2-core machine
+    slowed the next solver's call 2-3x whoever it was.
+    """
     times = {name: np.full((len(problems), repeats), np.nan) for name in names}
     prepared = {name: [solvers.prepare(p, name) for p in problems] for name in names}
-    for r in range(repeats):
-        for i in range(len(problems)):
-            for name in names:
-                kwargs = solvers.settings_for(
-                    name, solvers.HIGH if name != "partition" else solvers.DEFAULT
-                )
+    for i in range(len(problems)):
+        for name in names:
+            kwargs = solvers.settings_for(
+                name, solvers.HIGH if name != "partition" else solvers.DEFAULT
+            )
+            qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
+            for r in range(repeats):
                 start = time.perf_counter()
                 sol = qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
                 elapsed = time.perf_counter() - start
@@ -130,12 +139,15 @@ def motion(n_frames: int, n_muscles: int = 508, n_joints: int = 30, seed: int = 
     phase = rng.uniform(0, 2 * np.pi, A0.shape)
     a_phase = rng.uniform(0, 2 * np.pi, n_muscles)
     lb, ub = np.zeros(n_muscles), np.ones(n_muscles)
+    # The weights do not change during a motion: one P for every frame, as a
+    # user would write it (PartitionSolver then analyses P once).
+    P = 2.0 * np.eye(n_muscles)
     frames = []
     for k in range(n_frames):
         t = k / 100.0
         A = A0 * (1.0 + 0.2 * np.sin(2 * np.pi * 0.5 * t + phase))
         a_star = 0.45 + 0.4 * np.sin(2 * np.pi * 1.0 * t + a_phase)
-        frames.append(_problem(A, A @ a_star, lb, ub))
+        frames.append(_problem(A, A @ a_star, lb, ub, P))
     return frames
 
 

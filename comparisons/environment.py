@@ -48,4 +48,10 @@ def describe() -> dict:
             info[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             info[name] = "not installed"
+    try:
+        import qpsolvers_partition
+
+        info["partition kernel"] = "compiled" if qpsolvers_partition.COMPILED else "numpy"
+    except ImportError:
+        pass
     return info

@@ -10,10 +10,11 @@ Importing this package registers the solver ``"partition"`` with qpsolvers::
 import qpsolvers
 import qpsolvers.solvers
 
+from ._newton import COMPILED
 from .partition_ import partition_solve_problem, partition_solve_qp
 
 __version__ = "0.1.0"
-__all__ = ["partition_solve_problem", "partition_solve_qp", "register"]
+__all__ = ["COMPILED", "partition_solve_problem", "partition_solve_qp", "register"]
 
 NAME = "partition"
 

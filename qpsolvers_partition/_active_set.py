@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as spa
 
+from . import _newton
 from ._box import BoxPoint, DenseCurvature, DiagonalCurvature, Partition
 from ._kkt import (
     clip_to_box,
@@ -49,19 +50,18 @@ from ._kkt import (
     partition_system,
     solve_augmented,
 )
+from ._newton import (
+    ARMIJO,
+    EXTENSION,
+    LINE_SEARCH_EVALS,
+    LINEAR,
+    MAX_EXTENSIONS,
+    PROX_MU_START,
+    PROX_SOLVED,
+)
+from ._sparse_curvature import SparseCurvature
 from ._validation import BoxQP
 
-ARMIJO = 1e-4
-# Directional derivative still above this fraction of its initial value at the
-# unit step: d is nearly linear along the direction, look for unboundedness.
-LINEAR = 0.5
-LINE_SEARCH_EVALS = 60
-EXTENSION = 8.0
-MAX_EXTENSIONS = 40
-# Proximal weight mu relative to the largest diagonal entry of a singular S,
-# and how well a proximal subproblem must be solved before the anchor moves.
-PROX_MU_START = 1e-2
-PROX_SOLVED = 0.1
 # Relative margin of a Farkas certificate that rounding cannot explain.
 CERTIFICATE_MARGIN = 1e-9
 
@@ -152,8 +152,12 @@ class DualProblem:
         self.abs_b = np.abs(self.b)
         if qp.diag is not None:
             self.curv = DiagonalCurvature(qp.diag, qp.lb, qp.ub, self.A)
+        elif spa.issparse(qp.P):
+            self.curv = SparseCurvature(qp.P, qp.lb, qp.ub, self.A)
         else:
             self.curv = DenseCurvature(qp.P, qp.lb, qp.ub, self.A)
+        # Diagonal P and dense A: the lean Newton loop of ``_newton`` can run first.
+        self.lean = qp.diag is not None and not spa.issparse(A) and qp.m > 0
 
     def evaluate(
         self, y: np.ndarray, warm: Partition | None = None, prox: Proximal | None = None
@@ -172,6 +176,10 @@ class DualProblem:
         value = self.curv.quadratic(x) + float(c @ x) - float(y @ self.b)
         return _reweigh(_Iterate(y, point, g, value, g, value), prox)
 
+    def tolerance_floor(self, settings: Settings) -> np.ndarray:
+        """Absolute part of the row tolerance, in the scaled rows."""
+        return settings.eps_abs * self.row_scale + np.finfo(float).tiny
+
     def row_tolerance(self, it: _Iterate, settings: Settings, exact: bool = True) -> np.ndarray:
         """Per-row tolerance: tol times the size of the terms of A_i x - b_i.
 
@@ -184,7 +192,7 @@ class DualProblem:
             size = self.absA @ np.abs(x) + self.abs_b
         else:
             size = self.row_sum * float(np.abs(x).max(initial=0.0)) + self.abs_b
-        return settings.tol * size + (settings.eps_abs * self.row_scale + np.finfo(float).tiny)
+        return settings.tol * size + self.tolerance_floor(settings)
 
     def certificate_margin(self, w: np.ndarray) -> float:
         """min over the box of w'Ax minus w'b, relative to its terms (> 0 proves infeasibility)."""
@@ -292,7 +300,19 @@ def _bracketed(dual, it, d, lo, hi, s0, safeguards, prox):
 
 
 def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> Result:
-    """Run the globalised partitioning iteration on a validated QP."""
+    """Run the globalised partitioning iteration on a validated QP.
+
+    With a diagonal P and dense A the lean Newton loop of ``_newton`` runs
+    first; the globalised iteration continues from where it stops. With
+    ``settings.verbose`` the globalised iteration runs alone, to log each step.
+    """
+    lean = None
+    if _newton.compiled(qp) and not settings.verbose:
+        lean = _newton.compiled_steps(
+            qp, settings.tol, settings.eps_abs, seed, settings.max_iter + 1
+        )
+        if isinstance(lean, _newton.Converged):
+            return _lean_result(qp, lean)
     dual = DualProblem(qp)
     m = qp.m
     safeguards: list = []
@@ -300,17 +320,39 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
     if seed is None:
         seed = Partition(dual.curv.pinned.copy(), np.zeros(qp.n, dtype=bool))
     start = dual.on_partition(y0, seed)
-    # First step: the KKT solution of the seeded partition (all free when cold).
-    S = dual.curv.schur(start.point)
-    reduced = factor_reduced(S)
-    if reduced is None:
-        safeguards.append("singular_schur")
-        reduced = factor_shifted(S, PROX_MU_START * _top(S))
-    it = dual.evaluate(reduced.newton_step(start.g), seed)
+    if lean is None and dual.lean and not settings.verbose:
+        lean = _newton.numpy_steps(
+            dual,
+            settings.tol,
+            dual.tolerance_floor(settings),
+            y0,
+            seed.free,
+            start.g,
+            settings.max_iter + 1,
+        )
+        if isinstance(lean, _newton.Converged):
+            return _lean_result(qp, lean)
+    steps = 0 if lean is None else lean.steps
+    if lean is not None:
+        safeguards += lean.safeguards
+    if steps == 0:
+        # First step: the KKT solution of the seeded partition (all free when cold).
+        S = dual.curv.schur(start.point)
+        reduced = factor_reduced(S)
+        if reduced is None:
+            safeguards.append("singular_schur")
+            reduced = factor_shifted(S, PROX_MU_START * _top(S))
+        it = dual.evaluate(reduced.newton_step(start.g), seed)
+    else:
+        it = dual.evaluate(lean.y)
     prox: Proximal | None = None
+    if lean is not None and lean.mu > 0.0:  # the lean loop's proximal term goes on
+        prox = Proximal(lean.mu, lean.anchor)
+        it = _reweigh(it, prox)
     previous = None
     stalls = 0
-    for k in range(settings.max_iter + 1):
+    # The iterate at index k is the point after k + 1 Newton steps.
+    for k in range(max(steps - 1, 0), settings.max_iter + 1):
         abs_g = np.abs(it.g)
         tol = dual.row_tolerance(it, settings, exact=False)
         res = float((abs_g / tol).max()) if m else 0.0
@@ -440,6 +482,21 @@ def _certificate(dual: DualProblem, it: _Iterate) -> np.ndarray | None:
         if dual.certificate_margin(w) > CERTIFICATE_MARGIN:
             return w
     return None
+
+
+def _lean_result(qp: BoxQP, lean: _newton.Converged) -> Result:
+    """The optimal result of the lean Newton loop, in the caller's row scaling."""
+    scale = lean.row_scale
+    return Result(
+        status="optimal",
+        x=lean.x,
+        y=lean.y * scale,
+        iterations=lean.steps - 1,
+        partition=Partition(*_newton.partition_of(lean.u, qp.lb, qp.ub)),
+        safeguards=lean.safeguards,
+        residual=lean.residual,
+        products=(lean.g / scale, lean.abs_Ax / scale, lean.ATy),
+    )
 
 
 def _result(status, dual, it, k, safeguards, certificate=None, residual=np.inf) -> Result:

@@ -46,7 +46,8 @@ class BoxPoint:
     x: np.ndarray
     partition: Partition
     murty_pivots: int = 0
-    chol: tuple | None = field(default=None, repr=False)
+    #: Factor of P_FF: a LAPACK Cholesky factor (dense P) or a SparseFactor.
+    chol: object | None = field(default=None, repr=False)
 
 
 class DiagonalCurvature:
@@ -68,10 +69,13 @@ class DiagonalCurvature:
 
     def minimize(self, c: np.ndarray, warm: Partition | None = None) -> BoxPoint:
         unconstrained = -c * self.inv_p
-        lower = (unconstrained < self.lb) | self.pinned
-        upper = (unconstrained > self.ub) & ~lower
         x = np.minimum(np.maximum(unconstrained, self.lb), self.ub)
-        return BoxPoint(x, Partition(lower, upper))
+        return BoxPoint(x, self.partition_of(unconstrained))
+
+    def partition_of(self, unconstrained: np.ndarray) -> Partition:
+        """Fixed set of the clip of the unconstrained minimiser -c / p."""
+        lower = (unconstrained < self.lb) | self.pinned
+        return Partition(lower, (unconstrained > self.ub) & ~lower)
 
     def on_partition(self, c: np.ndarray, part: Partition) -> BoxPoint:
         x = np.where(part.lower, self.lb, np.where(part.upper, self.ub, -c * self.inv_p))

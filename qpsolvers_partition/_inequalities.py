@@ -63,7 +63,7 @@ def lift_curvature(diag, P, p: int):
         return np.concatenate([diag, np.zeros(p)]), None
     n = P.shape[0]
     lifted = np.zeros((n + p, n + p))
-    lifted[:n, :n] = P
+    lifted[:n, :n] = P.toarray() if spa.issparse(P) else P
     return None, lifted
 
 

@@ -29,6 +29,10 @@ RANK_TOL = 1e-14
 # Newton's method: the residual that decides convergence is computed afresh).
 UPDATE_FRACTION = 0.25
 REBUILD_EVERY = 16
+# Downdates S -= w_j a_j a_j' cancel: S is rebuilt once their mass,
+# sum of w_j |a_j|^2, exceeds this multiple of S's largest diagonal entry
+# (so that eps times the mass stays below 1e-10 of S).
+DRIFT_RATIO = 1e6
 
 
 def weighted_gram(A, w: np.ndarray) -> np.ndarray:
@@ -47,6 +51,7 @@ class DiagonalSchur:
         self.free: np.ndarray | None = None
         self.S: np.ndarray | None = None
         self.updates = 0
+        self.mass = 0.0
 
     def __call__(self, free: np.ndarray) -> np.ndarray:
         if self.free is not None:
@@ -60,13 +65,17 @@ class DiagonalSchur:
             ):
                 A_c = self.A[:, changed]
                 signed = np.where(free[changed], self.inv_p[changed], -self.inv_p[changed])
-                self.S = self.S + (A_c * signed) @ A_c.T
-                self.free = free
-                self.updates += 1
-                return self.S
+                S = self.S + (A_c * signed) @ A_c.T
+                self.mass += float(np.maximum(-signed, 0.0) @ (A_c * A_c).sum(axis=0))
+                if self.mass <= DRIFT_RATIO * S.diagonal().max(initial=0.0):
+                    self.S = S
+                    self.free = free
+                    self.updates += 1
+                    return self.S
         self.S = weighted_gram(self.A, np.where(free, self.inv_p, 0.0))
         self.free = free
         self.updates = 0
+        self.mass = 0.0
         return self.S
 
 
@@ -151,7 +160,7 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     """
     k, m = top.shape[0], bottom.shape[0]
     rhs = np.concatenate([top, bottom])
-    sparse = spa.issparse(A_F) or H_FF.ndim == 1
+    sparse = spa.issparse(A_F) or spa.issparse(H_FF) or H_FF.ndim == 1
     if sparse:
         H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
         K = spa.bmat([[H, spa.csc_matrix(A_F).T], [spa.csc_matrix(A_F), None]], format="csc")

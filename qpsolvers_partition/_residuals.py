@@ -7,6 +7,11 @@ import scipy.sparse as spa
 
 from ._validation import BoxQP
 
+try:
+    from . import _lean
+except ImportError:  # the compiled kernel is not built
+    _lean = None
+
 
 def kkt_point(
     qp: BoxQP, x: np.ndarray, y: np.ndarray, fixed: np.ndarray, products: tuple | None = None
@@ -19,12 +24,35 @@ def kkt_point(
     terms each is made of (at least 1). ``products`` = (A x - b, |A| |x|, A'y)
     when the caller already has them.
     """
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
     A = qp.A
     if products is None:
         absA = abs(A) if spa.issparse(A) else np.abs(A)
         products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
     residual, absAx, ATy = products
+    if qp.diag is not None and _lean is not None:
+        z_box, terms = _lean.kkt_diagonal(
+            qp.diag, qp.q, qp.lb, qp.ub, qp.b, x, y, ATy, residual, absAx, fixed.view(np.uint8)
+        )
+    else:
+        z_box, terms = _terms(qp, x, y, fixed, residual, absAx, ATy)
+    x_Px, q_x, b_y, low, up, primal, primal_scale, dual, dual_scale = terms
+    gap_terms = (x_Px, q_x, b_y, low, up)
+    gap = abs(sum(gap_terms))
+    gap_scale = max(1.0, *(abs(t) for t in gap_terms))
+    return z_box, {
+        "objective": 0.5 * x_Px + q_x,
+        "primal_residual": primal,
+        "dual_residual": dual,
+        "duality_gap": gap,
+        "primal_residual_rel": primal / primal_scale,
+        "dual_residual_rel": dual / dual_scale,
+        "duality_gap_rel": gap / gap_scale,
+    }
+
+
+def _terms(qp: BoxQP, x, y, fixed, residual, absAx, ATy) -> tuple:
+    """z_box and the terms of the residuals (see ``_lean.kkt_diagonal``), with numpy."""
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
     stationary = Px + qp.q + ATy
     z_box = np.where(fixed, -stationary, 0.0)
     primal = max(
@@ -37,18 +65,8 @@ def kkt_point(
     dual_scale = max(1.0, _max_abs(Px), _max_abs(qp.q), _max_abs(ATy), _max_abs(z_box))
     low = np.where(np.isfinite(qp.lb), qp.lb, 0.0) @ np.minimum(z_box, 0.0)
     up = np.where(np.isfinite(qp.ub), qp.ub, 0.0) @ np.maximum(z_box, 0.0)
-    gap_terms = (float(x @ Px), float(qp.q @ x), float(qp.b @ y), float(low), float(up))
-    gap = abs(sum(gap_terms))
-    gap_scale = max(1.0, *(abs(t) for t in gap_terms))
-    return z_box, {
-        "objective": 0.5 * gap_terms[0] + gap_terms[1],
-        "primal_residual": primal,
-        "dual_residual": dual,
-        "duality_gap": gap,
-        "primal_residual_rel": primal / primal_scale,
-        "dual_residual_rel": dual / dual_scale,
-        "duality_gap_rel": gap / gap_scale,
-    }
+    terms = (float(x @ Px), float(qp.q @ x), float(qp.b @ y), float(low), float(up))
+    return z_box, (*terms, primal, primal_scale, dual, dual_scale)
 
 
 def _max_abs(v: np.ndarray) -> float:

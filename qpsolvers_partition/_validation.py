@@ -14,6 +14,12 @@ from qpsolvers import ProblemError
 from scipy.linalg import lapack
 
 from ._inequalities import Inequalities, lift_curvature, lift_matrix
+from ._sparse_curvature import definite_part
+
+try:
+    from . import _lean
+except ImportError:  # the compiled kernel is not built
+    _lean = None
 
 Matrix = np.ndarray | spa.spmatrix | spa.sparray
 
@@ -71,7 +77,8 @@ class BoxQP:
 
 def _as_vector(v, name: str, n: int | None) -> np.ndarray:
     try:
-        v = np.asarray(v, dtype=float)
+        # Contiguous, as the compiled kernel wants its vectors (no copy if already).
+        v = np.ascontiguousarray(v, dtype=float)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{name} must be a real vector: {e}") from None
     if v.ndim == 2 and 1 in v.shape:
@@ -108,15 +115,41 @@ def _check_finite(values: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} contains NaN or infinite entries")
 
 
-def _off_diagonal(P: np.ndarray) -> np.ndarray:
-    """Strided view of the off-diagonal entries of a square array (no copy)."""
+def _offdiagonal_nonzero(P: np.ndarray) -> bool:
+    """Whether a square array has a nonzero (or NaN) entry off its diagonal.
+
+    The compiled scan reads each entry once and stops at the first such row;
+    the numpy fallback reads a strided view of the off-diagonal entries.
+    """
+    P = np.ascontiguousarray(P)
+    if _lean is not None:
+        return _lean.offdiagonal_nonzero(P)
     n = P.shape[0]
-    flat = np.ascontiguousarray(P).reshape(-1)
-    return flat[1:].reshape(n - 1, n + 1)[:, :n] if n > 1 else flat[:0]
+    flat = P.reshape(-1)
+    return bool(flat[1:].reshape(n - 1, n + 1)[:, :n].any()) if n > 1 else False
+
+
+def _only_main_diagonal(P, n: int) -> bool:
+    """Whether P is an (n, n) scipy.sparse DIA matrix storing its main diagonal only."""
+    return (
+        spa.issparse(P)
+        and P.format == "dia"
+        and P.shape == (n, n)
+        and bool((np.asarray(P.offsets) == 0).all())
+    )
+
+
+def _stored_offdiagonal_nonzero(P: spa.csr_matrix) -> bool:
+    """Whether a CSR matrix stores a nonzero entry off its diagonal, in O(nnz)."""
+    rows = np.repeat(np.arange(P.shape[0]), np.diff(P.indptr))
+    return bool(P.data[P.indices != rows].any())
 
 
 def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
-    """Split P into its diagonal (when diagonal) or a dense symmetric matrix.
+    """Split P into its diagonal (when diagonal) or a symmetric matrix.
+
+    A sparse P that is definite stays sparse (CSC); any other P is returned
+    as a dense array.
 
     The diagonal test reads each off-diagonal entry once and comes first: NaN
     is nonzero, so a diagonal verdict leaves only the diagonal to check.
@@ -129,13 +162,16 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
     """
     if spa.issparse(P):
         _check_finite(P.data, "P")
-        offdiag = P - spa.diags(P.diagonal())
-        offdiag.eliminate_zeros()
-        if offdiag.nnz == 0:
+        if not _stored_offdiagonal_nonzero(P):
             diag = P.diagonal().copy()
             return diag, None, _singular(diag)
+        # A definite P stays sparse (its box QPs factor sparse P_FF); a
+        # semidefinite or doubtful one gets the dense analysis below.
+        definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
+        if definite is not None:
+            return None, definite, False
         P = P.toarray()
-    if not _off_diagonal(P).any():
+    if not _offdiagonal_nonzero(P):
         diag = P.diagonal().copy()
         _check_finite(diag, "P")
         return diag, None, _singular(diag)
@@ -202,29 +238,46 @@ def normalize(
         raise ProblemError("G and h must be given together")
     q = _as_vector(q, "q", None)
     n = q.shape[0]
-    if not np.isfinite(q).all():
-        raise ValueError("q contains NaN or infinite entries")
-    P = _as_matrix(P, "P", (n, n), check_finite=False)
+    if curvature is None and _only_main_diagonal(P, n):
+        # The usual sparse diagonal, scipy.sparse.diags(p): no conversion.
+        diag = np.ascontiguousarray(P.diagonal(), dtype=float)
+        _check_finite(diag, "P")
+        curvature = (diag, None, _singular(diag))
+    else:
+        P = _as_matrix(P, "P", (n, n), check_finite=False)
     if A is None:
         A = np.zeros((0, n))
         b = np.zeros(0)
     else:
-        A = _as_matrix(A, "A", (None, n))
+        A = _as_matrix(A, "A", (None, n), check_finite=False)
         b = _as_vector(b, "b", A.shape[0])
-        if not np.isfinite(b).all():
-            raise ValueError("b contains NaN or infinite entries")
     lb_ = _bound(lb, "lb", n, -np.inf)
     ub_ = _bound(ub, "ub", n, np.inf)
-    if np.isposinf(lb_).any():
-        raise ValueError("lb contains +inf")
-    if np.isneginf(ub_).any():
-        raise ValueError("ub contains -inf")
-    if (lb_ > ub_).any():
-        i = int(np.argmax(lb_ > ub_))
-        raise ValueError(f"lb > ub at index {i} ({lb_[i]} > {ub_[i]})")
+    fused = _lean is not None and isinstance(A, np.ndarray) and A.flags.c_contiguous
+    if not (fused and _lean.vectors_valid(q, b, lb_, ub_, A)):
+        _check_vectors(q, A, b, lb_, ub_)
     diag, dense, singular = _curvature(P) if curvature is None else curvature
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, lb is not None, ub is not None, singular)
     return qp if G is None else _lift(qp, G, h)
+
+
+def _check_vectors(q, A, b, lb, ub) -> None:
+    """The value checks of :func:`normalize`, each naming its argument."""
+    if not np.isfinite(q).all():
+        raise ValueError("q contains NaN or infinite entries")
+    _check_finite(A.data if spa.issparse(A) else A, "A")
+    if not np.isfinite(b).all():
+        raise ValueError("b contains NaN or infinite entries")
+    for v, name in ((lb, "lb"), (ub, "ub")):
+        if np.isnan(v).any():
+            raise ValueError(f"{name} contains NaN")
+    if np.isposinf(lb).any():
+        raise ValueError("lb contains +inf")
+    if np.isneginf(ub).any():
+        raise ValueError("ub contains -inf")
+    if (lb > ub).any():
+        i = int(np.argmax(lb > ub))
+        raise ValueError(f"lb > ub at index {i} ({lb[i]} > {ub[i]})")
 
 
 def _lift(qp: BoxQP, G, h) -> BoxQP:
@@ -255,9 +308,4 @@ def _lift(qp: BoxQP, G, h) -> BoxQP:
 
 
 def _bound(v, name: str, n: int, default: float) -> np.ndarray:
-    if v is None:
-        return np.full(n, default)
-    v = _as_vector(v, name, n)
-    if np.isnan(v).any():
-        raise ValueError(f"{name} contains NaN")
-    return v
+    return np.full(n, default) if v is None else _as_vector(v, name, n)

@@ -116,3 +116,14 @@ def test_shapes_without_other_constraints():
     assert sol.y.shape == (0,)
     assert sol.z_box.shape == (0,)
     assert sol.z.shape == (1,)
+
+
+def test_sparse_non_diagonal_P_with_inequalities():
+    """A sparse definite P stays sparse without G; with G it is lifted densely."""
+    for seed in range(3):
+        dense = inequality_problem(seed, 30, 5, 8, dense_P=True, bounds=True)
+        d = dense
+        sparse = qpsolvers.Problem(spa.csc_matrix(d.P), d.q, d.G, d.h, d.A, d.b, d.lb, d.ub)
+        expected, got = solve(dense), solve(sparse)
+        check_solution(sparse, got)
+        np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-10)

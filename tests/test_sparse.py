@@ -8,6 +8,14 @@ import qpsolvers
 import scipy.sparse as spa
 from problems import kkt_rel, random_problem, solve
 
+from qpsolvers_partition._box import Partition
+from qpsolvers_partition._sparse_curvature import (
+    SparseCurvature,
+    schur_complement,
+    symmetric_order,
+)
+from qpsolvers_partition._validation import normalize
+
 
 def sparse_copy(problem: qpsolvers.Problem) -> qpsolvers.Problem:
     def convert(M):
@@ -72,3 +80,88 @@ def test_large_sparse_problem_in_bounded_memory(flat_every):
     assert kkt_rel(sol) <= 1e-9
     # Measured 12 and 15 MB for 5 MB of data: a dense n x n or n x m would be 800 MB.
     assert peak <= 6 * data, peak
+
+
+def sparse_definite_P(seed: int, n: int, density: float) -> spa.csc_matrix:
+    """A sparse positive definite P = B B' + 0.1 I with a sparse random B."""
+    B = spa.random(n, n, density=density, random_state=seed, format="csc")
+    return spa.csc_matrix(B @ B.T + 0.1 * spa.eye(n))
+
+
+def with_P(problem: qpsolvers.Problem, P, sparse: bool) -> qpsolvers.Problem:
+    """The problem with curvature P, all matrices sparse or all dense."""
+    p = problem
+    if sparse:
+        return qpsolvers.Problem(
+            spa.csc_matrix(P), p.q, A=spa.csc_matrix(p.A), b=p.b, lb=p.lb, ub=p.ub
+        )
+    return qpsolvers.Problem(P.toarray(), p.q, A=p.A, b=p.b, lb=p.lb, ub=p.ub)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_sparse_nondiagonal_P_stays_sparse_and_matches_dense(seed):
+    # A large load puts many variables on bounds: the box QPs pivot.
+    base = random_problem(seed, 80, 12, redundant=1, fixed=2, infinite=0.2, load=3.0)
+    P = sparse_definite_P(seed, 80, 0.03)
+    sparse_problem = with_P(base, P, sparse=True)
+    assert spa.issparse(normalize(*sparse_problem.unpack()).P)
+    dense, sparse = solve(with_P(base, P, sparse=False)), solve(sparse_problem)
+    assert dense.found and sparse.found
+    np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-10)
+    assert kkt_rel(sparse) <= 1e-9
+
+
+def test_sparse_semidefinite_nondiagonal_P_is_analysed_dense():
+    base = random_problem(0, 40, 6, load=3.0)
+    B = spa.random(40, 30, density=0.1, random_state=0, format="csc")
+    P = spa.csc_matrix(B @ B.T)  # rank <= 30
+    qp = normalize(*with_P(base, P, sparse=True).unpack())
+    assert qp.singular and not spa.issparse(qp.P)
+    dense, sparse = solve(with_P(base, P, sparse=False)), solve(with_P(base, P, sparse=True))
+    assert dense.found and sparse.found
+    np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-10)
+
+
+def test_sparse_asymmetric_P_is_rejected():
+    P = sparse_definite_P(0, 20, 0.1).tolil()
+    P[0, 1] += 1.0
+    with pytest.raises(ValueError, match="not symmetric"):
+        solve(qpsolvers.Problem(spa.csc_matrix(P), np.ones(20)))
+
+
+@pytest.mark.parametrize("density", [0.02, 0.3])
+def test_schur_complement_matches_its_definition(density):
+    # Sparse and nearly full factor columns take the two branches of gram().
+    rng = np.random.default_rng(1)
+    n, m = 60, 15
+    P = sparse_definite_P(2, n, density)
+    A = spa.random(m, n, density=0.1, random_state=3, format="csc")
+    free = rng.random(n) < 0.7
+    rank = np.empty(n, dtype=int)
+    rank[symmetric_order(P)] = np.arange(n)
+    S = schur_complement(P, A, free, rank)
+    A_F = A[:, free].toarray()
+    expected = A_F @ np.linalg.solve(P.toarray()[np.ix_(free, free)], A_F.T)
+    np.testing.assert_allclose(S, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+
+
+def test_schur_updates_match_rebuilds():
+    # Each step swaps a few variables between free and fixed: S is updated.
+    rng = np.random.default_rng(4)
+    n, m = 80, 20
+    P = sparse_definite_P(5, n, 0.05)
+    A = spa.random(m, n, density=0.2, random_state=6, format="csc")
+    lb, ub = np.zeros(n), np.ones(n)
+    curv = SparseCurvature(P, lb, ub, A)
+    lower = rng.random(n) < 0.2
+    updated = 0
+    for _ in range(6):
+        flip = rng.choice(n, size=2, replace=False)
+        lower[flip] = ~lower[flip]
+        part = Partition(lower.copy(), np.zeros(n, dtype=bool))
+        point = curv.on_partition(rng.standard_normal(n), part)
+        S = curv.schur(point)
+        expected = schur_complement(P, spa.csc_matrix(A), ~lower, curv.rank)
+        np.testing.assert_allclose(S, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        updated = max(updated, curv._schur.updates)
+    assert updated > 0

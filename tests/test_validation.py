@@ -123,3 +123,23 @@ def test_bad_initvals_and_active_set():
         solve(problem, active_set=qpsolvers.ActiveSet(lb_indices=[N]))
     with pytest.raises(ParamError, match="qpsolvers.ActiveSet"):
         solve(problem, active_set=[0])
+
+
+def test_sparse_diagonal_P_of_every_format():
+    """scipy.sparse.diags (DIA, read without conversion), CSR and CSC agree with dense."""
+    import scipy.sparse as spa
+    from problems import random_problem, solve
+
+    base = random_problem(4, 20, 4, load=3.0)
+    expected = solve(base)
+    p = base.P.diagonal()
+    for P in (spa.diags(p), spa.csr_matrix(np.diag(p)), spa.csc_matrix(np.diag(p))):
+        got = solve(qpsolvers.Problem(P, base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub))
+        assert got.found
+        np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-12)
+    bad = p.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="P contains NaN"):
+        solve(qpsolvers.Problem(spa.diags(bad), base.q, A=base.A, b=base.b, lb=base.lb))
+    with pytest.raises(ValueError, match="P has shape"):
+        solve(qpsolvers.Problem(spa.diags(p[:-1]), base.q, A=base.A, b=base.b))

@@ -1,0 +1,679 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True
+"""Compiled form of the lean Newton loop of ``_newton.py`` (diagonal P, dense A).
+
+At muscle sizes (m ~ 30 rows, n ~ 500 variables) one Newton step is about
+40k flops, a few microseconds, while the same step written with numpy costs
+some 40 calls of 2-5 microseconds each. This kernel runs the steps of
+``_newton.numpy_steps`` without returning to Python, with the same tests,
+plus the line search of ``_active_set`` where the numpy loop would stop;
+``tests/test_lean.py`` checks that both give the same answers. The Cholesky factorisation is LAPACK's, from scipy
+(no new library); the products are plain loops, because a threaded BLAS
+costs more in thread wake-ups than these small products take, and far more
+on a busy machine.
+
+The kernel works on the row-scaled A, C-ordered (m, n). The Schur
+complement S = A_F diag(1/p_F) A_F' is kept in the lower triangle of a
+C-ordered (m, m) array, which is the upper triangle of the same memory in
+LAPACK's column-major view.
+"""
+
+from libc.float cimport DBL_EPSILON
+from libc.math cimport INFINITY, fabs, fmax
+from libc.stdint cimport uint64_t
+from libc.string cimport memcpy
+from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
+
+import numpy as np
+
+# Must match _kkt.RANK_TOL (the other constants are passed in by _newton).
+cdef double RANK_TOL = 1e-14
+
+
+def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
+    """Whether a square C-ordered array has a nonzero or NaN entry off its diagonal.
+
+    One pass over the entries, a row at a time, stopping after the first row
+    with such an entry: the O(n^2) test that tells a diagonal P given as a
+    dense array. The bits of each entry, sign bit aside (-0.0 is zero), are
+    OR-ed together: branch-free, so the compiler vectorises the scan.
+    """
+    cdef Py_ssize_t n = P.shape[0], i, j
+    cdef uint64_t acc = 0
+    cdef uint64_t magnitude = 0x7FFFFFFFFFFFFFFF
+    cdef const uint64_t* row
+    with nogil:
+        for i in range(n):
+            row = <const uint64_t*> &P[i, 0]
+            for j in range(i):
+                acc |= row[j] & magnitude
+            for j in range(i + 1, n):
+                acc |= row[j] & magnitude
+            if acc:
+                break
+    return acc != 0
+
+
+cdef double _update_schur(const double[:, ::1] As, const double[::1] inv_p, unsigned char[::1] to,
+                          unsigned char[::1] since, double[:, ::1] S,
+                          Py_ssize_t[::1] cols, double[::1] alphas, double[::1] buf) noexcept nogil:
+    """S += sum of +-inv_p_j a_j a_j' over the j whose free state differs.
+
+    ``to`` is the new free set and ``since`` the one S was built for; with
+    ``since`` all False, this builds S for ``to`` from S = 0. Returns the
+    mass of the downdates, the sum of inv_p_j |a_j|^2 over the removed j:
+    the scale of the cancellation they cause in S.
+    """
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j, k = 0
+    cdef double mass = 0.0, norm
+    for j in range(n):
+        if to[j] != since[j]:
+            cols[k] = j
+            alphas[k] = inv_p[j] if to[j] else -inv_p[j]
+            if not to[j]:
+                norm = 0.0
+                for i in range(m):
+                    norm += As[i, j] * As[i, j]
+                mass += inv_p[j] * norm
+            k += 1
+    _rank_updates(As, cols, alphas, k, S, buf)
+    return mass
+
+
+cdef void _rank_updates(const double[:, ::1] As, Py_ssize_t[::1] cols, double[::1] alphas,
+                        Py_ssize_t k, double[:, ::1] S, double[::1] buf) noexcept nogil:
+    """S += sum_r alphas_r a_{cols_r} a_{cols_r}' on the lower triangle.
+
+    Four columns at a time, gathered into ``buf`` (4 m): each row of S is
+    loaded once per four multiply-adds instead of once per one (the loop is
+    bound by memory).
+    """
+    cdef Py_ssize_t m = As.shape[0], i, l, r = 0, w, width
+    cdef double c0, c1, c2, c3
+    cdef double* a0 = &buf[0]
+    cdef double* a1 = &buf[m]
+    cdef double* a2 = &buf[2 * m]
+    cdef double* a3 = &buf[3 * m]
+    cdef double* row
+    while r < k:
+        width = k - r if k - r < 4 else 4
+        for w in range(4):
+            for i in range(m):
+                buf[w * m + i] = As[i, cols[r + w]] if w < width else 0.0
+        for i in range(m):
+            c0 = alphas[r] * a0[i]
+            c1 = alphas[r + 1] * a1[i] if width > 1 else 0.0
+            c2 = alphas[r + 2] * a2[i] if width > 2 else 0.0
+            c3 = alphas[r + 3] * a3[i] if width > 3 else 0.0
+            row = &S[i, 0]
+            for l in range(i + 1):
+                row[l] += c0 * a0[l] + c1 * a1[l] + c2 * a2[l] + c3 * a3[l]
+        r += width
+
+
+cdef double _row_dot(const double[:, ::1] A, Py_ssize_t i, const double[::1] x) noexcept nogil:
+    """sum_j A_ij x_j, with four partial sums."""
+    cdef Py_ssize_t n = A.shape[1], j = 0
+    cdef const double* row = &A[i, 0]
+    cdef double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0
+    while j + 3 < n:
+        s0 += row[j] * x[j]
+        s1 += row[j + 1] * x[j + 1]
+        s2 += row[j + 2] * x[j + 2]
+        s3 += row[j + 3] * x[j + 3]
+        j += 4
+    while j < n:
+        s0 += row[j] * x[j]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
+cdef void _times_transpose(const double[:, ::1] A, const double[::1] y, double[::1] out) noexcept nogil:
+    """out += A'y, a row of A at a time (contiguous, it vectorises)."""
+    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
+    cdef double yi
+    cdef const double* row
+    for i in range(m):
+        yi = y[i]
+        row = &A[i, 0]
+        for j in range(n):
+            out[j] += row[j] * yi
+
+
+cdef double _abs_row_dot(const double[:, ::1] A, Py_ssize_t i, const double[::1] x) noexcept nogil:
+    """sum_j |A_ij| |x_j|, with four partial sums."""
+    cdef Py_ssize_t n = A.shape[1], j = 0
+    cdef const double* row = &A[i, 0]
+    cdef double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0
+    while j + 3 < n:
+        s0 += fabs(row[j]) * fabs(x[j])
+        s1 += fabs(row[j + 1]) * fabs(x[j + 1])
+        s2 += fabs(row[j + 2]) * fabs(x[j + 2])
+        s3 += fabs(row[j + 3]) * fabs(x[j + 3])
+        j += 4
+    while j < n:
+        s0 += fabs(row[j]) * fabs(x[j])
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
+cdef int _factor(double[:, ::1] S, double[:, ::1] L) noexcept nogil:
+    """Cholesky of S into L; 1 when S is numerically singular (A_F lost rank)."""
+    cdef int m = <int>S.shape[0], info = 0, i
+    cdef double top = 0.0, low
+    for i in range(m):
+        if S[i, i] > top:
+            top = S[i, i]
+    if not top > 0.0:
+        return 1
+    memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
+    # The C-ordered lower triangle is LAPACK's (column-major) upper one.
+    dpotrf(b"U", &m, &L[0, 0], &m, &info)
+    if info != 0:
+        return 1
+    low = L[0, 0]
+    for i in range(m):
+        if L[i, i] < low:
+            low = L[i, i]
+    if low * low <= RANK_TOL * top:
+        return 1
+    return 0
+
+
+cdef double _top(double[:, ::1] S) noexcept nogil:
+    cdef Py_ssize_t i
+    cdef double top = 0.0
+    for i in range(S.shape[0]):
+        if S[i, i] > top:
+            top = S[i, i]
+    return top
+
+
+cdef double _scale_of(double[:, ::1] S) noexcept nogil:
+    """The largest diagonal entry of S, or 1 when there is none (``_active_set._top``)."""
+    cdef double top = _top(S)
+    return top if top > 0.0 else 1.0
+
+
+cdef double _factor_shifted(double[:, ::1] S, double[:, ::1] L, double mu) noexcept nogil:
+    """Cholesky of S + mu I into L, mu raised until rounding in S cannot defeat it.
+
+    ``_kkt.factor_shifted``; returns the shift used.
+    """
+    cdef int m = <int>S.shape[0], info = 1, i
+    cdef double top = _top(S)
+    if not top > 0.0:
+        top = 2.2250738585072014e-308
+    if mu < RANK_TOL * top:
+        mu = RANK_TOL * top
+    while True:
+        memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
+        for i in range(m):
+            L[i, i] += mu
+        dpotrf(b"U", &m, &L[0, 0], &m, &info)
+        if info == 0:
+            return mu
+        mu *= 10.0
+
+
+cdef void _solve(double[:, ::1] L, double[::1] g, double[::1] step) noexcept nogil:
+    cdef int m = <int>L.shape[0], one = 1, info = 0
+    memcpy(&step[0], &g[0], m * sizeof(double))
+    dpotrs(b"U", &m, &one, &L[0, 0], &m, &step[0], &m, &info)
+
+
+def prepare(const double[:, ::1] A, const double[::1] b_in):
+    """Rows of A and b scaled to unit max-norm, and the data the loop needs.
+
+    The same scaling as ``_active_set.DualProblem`` (1 / max_j |A_ij|, rows
+    of zeros left alone), so that the globalised iteration can continue from
+    the loop's y. Returns ``(As, row_scale, row_sum, b, abs_b)``: the scaled
+    A, C-ordered, the scales, sum_j |As_ij|, the scaled b and its |b|.
+    """
+    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
+    As_arr = np.empty((m, n))
+    vec = np.empty((4, m))
+    cdef double[:, ::1] As = As_arr, v = vec
+    cdef double top, a, total
+    with nogil:
+        for i in range(m):
+            top = 0.0
+            for j in range(n):
+                if fabs(A[i, j]) > top:
+                    top = fabs(A[i, j])
+            v[0, i] = 1.0 / top if top > 0.0 else 1.0
+            total = 0.0
+            for j in range(n):
+                a = A[i, j] * v[0, i]
+                As[i, j] = a
+                total += fabs(a)
+            v[1, i] = total
+            v[2, i] = b_in[i] * v[0, i]
+            v[3, i] = fabs(v[2, i])
+    return As_arr, vec[0], vec[1], vec[2], vec[3]
+
+
+cdef double _evaluate(const double[:, ::1] As, const double[::1] q,
+                      const double[::1] p, const double[::1] inv_p, const double[::1] lb,
+                      const double[::1] ub, const double[::1] b, const double[::1] y,
+                      const double[::1] step, double t, double[::1] y_new, double[::1] c,
+                      double[::1] u, double[::1] x, double[::1] g, double* xmax) noexcept nogil:
+    """x(y + t step) and g = A x - b there; returns the dual value d(y + t step)."""
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef double value = 0.0
+    for i in range(m):
+        y_new[i] = y[i] + t * step[i]
+    memcpy(&c[0], &q[0], n * sizeof(double))
+    _times_transpose(As, y_new, c)
+    xmax[0] = 0.0
+    for j in range(n):
+        u[j] = -c[j] * inv_p[j]
+        x[j] = u[j]
+        if x[j] < lb[j]:
+            x[j] = lb[j]
+        if x[j] > ub[j]:
+            x[j] = ub[j]
+        if fabs(x[j]) > xmax[0]:
+            xmax[0] = fabs(x[j])
+        value += (0.5 * p[j] * x[j] + c[j]) * x[j]
+    for i in range(m):
+        g[i] = _row_dot(As, i, x) - b[i]
+        value -= y_new[i] * b[i]
+    return value
+
+
+cdef bint _converged(const double[:, ::1] As, const double[::1] x, const double[::1] g,
+                     double xmax, double tol, const double[::1] row_sum,
+                     const double[::1] abs_b, const double[::1] floor, double[::1] abs_ax,
+                     double* residual) noexcept nogil:
+    """|g_i| <= tol (|A_i| |x| + |b_i|) + floor_i on every row (cheap bound first)."""
+    cdef Py_ssize_t m = As.shape[0], i
+    cdef double bound
+    for i in range(m):
+        if not fabs(g[i]) <= tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]:
+            return False
+    residual[0] = 0.0
+    for i in range(m):
+        abs_ax[i] = _abs_row_dot(As, i, x)
+        bound = tol * (abs_ax[i] + abs_b[i]) + floor[i]
+        if not fabs(g[i]) <= bound:
+            return False
+        if fabs(g[i]) / bound > residual[0]:
+            residual[0] = fabs(g[i]) / bound
+    return True
+
+
+cdef double _dot(const double[::1] a, const double[::1] b) noexcept nogil:
+    cdef Py_ssize_t i
+    cdef double s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * b[i]
+    return s
+
+
+cdef double _slope(const double[::1] step, const double[::1] g, const double[::1] y,
+                   const double[::1] anchor, double mu) noexcept nogil:
+    """d'(g - mu (y - anchor)): the slope of d - mu/2 |y - anchor|^2 along d."""
+    cdef Py_ssize_t i
+    cdef double s = 0.0
+    for i in range(g.shape[0]):
+        s += step[i] * (g[i] - mu * (y[i] - anchor[i]))
+    return s
+
+
+cdef double _penalty(const double[::1] y, const double[::1] anchor, double mu) noexcept nogil:
+    """mu/2 |y - anchor|^2."""
+    cdef Py_ssize_t i
+    cdef double s = 0.0
+    if mu == 0.0:
+        return 0.0
+    for i in range(y.shape[0]):
+        s += (y[i] - anchor[i]) * (y[i] - anchor[i])
+    return 0.5 * mu * s
+
+
+def newton_loop(
+    const double[:, ::1] As,
+    const double[::1] b,
+    const double[::1] abs_b,
+    const double[::1] row_sum,
+    const double[::1] floor,
+    const double[::1] q,
+    const double[::1] p,
+    const double[::1] lb,
+    const double[::1] ub,
+    double tol,
+    const unsigned char[::1] lower_in,
+    const unsigned char[::1] upper_in,
+    const double[:, ::1] S0,
+    int max_steps,
+    double armijo,
+    double linear,
+    double extension,
+    int max_brackets,
+    int max_evals,
+    int rebuild_every,
+    double drift_ratio,
+    double prox_start,
+    double prox_solved,
+):
+    """Globalised Newton steps on the dual; see ``_newton`` and ``_active_set``.
+
+    The first step goes from the KKT point of the seeded partition
+    (``lower_in``, ``upper_in``; variables with lb = ub are fixed whatever
+    the seed) at y = 0. ``S0`` is that partition's Schur complement (a BLAS
+    product of the caller's, faster on large problems), or an empty array to
+    build it here by rank-one updates (faster on small ones). As in ``_active_set.solve_dual``: a unit step without sufficient
+    increase goes through the line search (geometric bracketing, then
+    Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
+    (``prox_start`` times the largest diagonal entry of S at first) and moves
+    the anchor, dividing mu by 10, whenever |ascent| <= ``prox_solved`` |g|.
+    A nearly linear piece, a line search without increase, a Newton step on
+    one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
+
+    Returns ``(converged, steps, y, free, x, u, g, abs_Ax, c, residual,
+    searched, singular, mu, anchor)``; when not converged only ``steps``,
+    ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
+    the proximal term in force there: mu = 0 when none). ``searched``,
+    ``singular``: whether a line search ran, whether S was singular at some
+    step.
+    """
+    cdef int m = <int>As.shape[0], n = <int>As.shape[1]
+    cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0, side
+    cdef double xmax, s0, s1, value = 0.0, new_value, change, residual = 0.0
+    cdef double obj = 0.0, new_obj, mu = 0.0, big_g, big_a, big_y, last_g = 0.0, last_y = 0.0
+    cdef double mass = 0.0
+    cdef bint rebuild
+    cdef double t, ta, tb, sa, sb, sc, best_t, best_v, v
+    cdef double eps = DBL_EPSILON
+    cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
+    # One allocation for every work vector: at muscle sizes each numpy
+    # allocation and memoryview costs as much as a step's arithmetic.
+    work_arr = np.empty(5 * n + 11 * m + 2 * m * m)
+    flags_arr = np.empty(3 * n, dtype=np.uint8)
+    cols_arr = np.empty(n, dtype=np.intp)
+    cdef double[::1] work = work_arr
+    cdef unsigned char[::1] flags = flags_arr
+    cdef Py_ssize_t[::1] cols = cols_arr
+    cdef double[::1] x = work[0:n], u = work[n:2 * n], c = work[2 * n:3 * n]
+    cdef double[::1] alphas = work[3 * n:4 * n], inv_p = work[4 * n:5 * n]
+    cdef Py_ssize_t o = 5 * n
+    cdef double[::1] y = work[o:o + m], y_new = work[o + m:o + 2 * m]
+    cdef double[::1] g = work[o + 2 * m:o + 3 * m], asc = work[o + 3 * m:o + 4 * m]
+    cdef double[::1] step = work[o + 4 * m:o + 5 * m], anchor = work[o + 5 * m:o + 6 * m]
+    cdef double[::1] abs_ax = work[o + 6 * m:o + 7 * m], buf = work[o + 7 * m:o + 11 * m]
+    o += 11 * m
+    cdef double[:, ::1] S = <double[:m, :m]> &work[o]
+    cdef double[:, ::1] L = <double[:m, :m]> &work[o + m * m]
+    cdef unsigned char[::1] free = flags[0:n], new_free = flags[n:2 * n], none = flags[2 * n:3 * n]
+    with nogil:
+        for i in range(m):
+            y[i] = 0.0
+            anchor[i] = 0.0
+            for j in range(m):
+                S[i, j] = S0[i, j] if S0.shape[0] else 0.0
+        for j in range(n):
+            inv_p[j] = 1.0 / p[j]
+            none[j] = 0
+            if lb[j] == ub[j] or lower_in[j]:
+                x[j] = lb[j]
+                free[j] = 0
+            elif upper_in[j]:
+                x[j] = ub[j]
+                free[j] = 0
+            else:
+                x[j] = -q[j] * inv_p[j]
+                free[j] = 1
+        if S0.shape[0] == 0:
+            _update_schur(As, inv_p, free, none, S, cols, alphas, buf)
+        for i in range(m):
+            g[i] = _row_dot(As, i, x) - b[i]
+            asc[i] = g[i]
+        k = 1
+        # The first step: the seeded partition's KKT point (regularised when
+        # its S is singular, like _active_set's first step).
+        if _factor(S, L) != 0:
+            singular = True
+            _factor_shifted(S, L, prox_start * _scale_of(S))
+        _solve(L, g, step)
+        while k <= max_steps:
+            # asc: ascent where the step starts; s0 = d'asc there.
+            s0 = _dot(step, asc)
+            unit = True
+            new_value = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, 1.0, y_new, c, u, x,
+                                  g, &xmax)
+            if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
+                converged = True
+                break
+            new_obj = new_value - _penalty(y_new, anchor, mu)
+            s1 = _slope(step, g, y_new, anchor, mu)
+            if first or (s1 >= 0.0 and s1 <= linear * s0):
+                ok = True
+            elif s1 >= 0.0:
+                # Nearly linear: an extended step or a certificate, the
+                # globalised iteration's business.
+                ok = False
+            else:
+                change = new_obj - obj
+                if fabs(change) <= 1e3 * eps * fabs(obj):
+                    change = 0.5 * (s0 + s1)
+                ok = change >= armijo * s0
+                if not ok:
+                    # Bracket the maximiser along the step geometrically, then
+                    # Illinois on the slope, as _active_set._line_search does.
+                    searched = True
+                    unit = False
+                    tb, sb = 1.0, s1
+                    ta, sa = 0.0, s0
+                    for e in range(max_brackets):
+                        t = tb / extension
+                        v = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u,
+                                      x, g, &xmax) - _penalty(y_new, anchor, mu)
+                        sc = _slope(step, g, y_new, anchor, mu)
+                        if sc >= 0.0:
+                            ta, sa = t, sc
+                            if sc <= linear * s0:
+                                ok = True
+                                new_obj = v
+                            break
+                        tb, sb = t, sc
+                    if not ok:
+                        best_t, best_v = ta, (obj if ta == 0.0 else v)
+                        side = 0
+                        for e in range(max_evals):
+                            t = tb - sb * (tb - ta) / (sb - sa)
+                            if not ta < t < tb:
+                                t = 0.5 * (ta + tb)
+                            v = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new,
+                                          c, u, x, g, &xmax) - _penalty(y_new, anchor, mu)
+                            sc = _slope(step, g, y_new, anchor, mu)
+                            if v > best_v:
+                                best_t, best_v = t, v
+                            if fabs(sc) <= 1e-3 * s0:
+                                if v >= obj:
+                                    ok = True
+                                    new_obj = v
+                                break
+                            if sc > 0.0:
+                                ta, sa = t, sc
+                                if side == 1:
+                                    sb *= 0.5
+                                side = 1
+                            else:
+                                tb, sb = t, sc
+                                if side == -1:
+                                    sa *= 0.5
+                                side = -1
+                            if tb - ta <= 1e-15 * tb:
+                                break
+                        if not ok and best_t > 0.0 and best_v > obj:
+                            ok = True
+                            new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, best_t,
+                                                y_new, c, u, x, g, &xmax)
+                            new_obj -= _penalty(y_new, anchor, mu)
+                    if ok and _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax,
+                                         &residual):
+                        converged = True
+                        break
+            if not ok:
+                steps = k - 1
+                break
+            first = 0
+            changed = 0
+            n_free = 0
+            for j in range(n):
+                new_free[j] = (u[j] >= lb[j]) and (u[j] <= ub[j]) and lb[j] != ub[j]
+                n_free += new_free[j]
+                if new_free[j] != free[j]:
+                    changed += 1
+            memcpy(&y[0], &y_new[0], m * sizeof(double))
+            obj = new_obj
+            steps = k
+            if changed == 0 and unit and not prox:
+                # Newton's full step is exact on one quadratic piece: what is
+                # left is rounding, the globalised iteration's business.
+                break
+            big_g = 0.0
+            big_y = 0.0
+            for i in range(m):
+                big_g = fmax(big_g, fabs(g[i]))
+                big_y = fmax(big_y, fabs(y[i]))
+            if k > 1 and big_g >= 0.5 * last_g and big_y > 2.0 * last_y:
+                # y grows while the residual does not contract: the sign of an
+                # infeasible problem, whose certificate the globalised
+                # iteration looks for.
+                break
+            last_g, last_y = big_g, big_y
+            if prox:
+                big_g = 0.0
+                big_a = 0.0
+                for i in range(m):
+                    big_g = fmax(big_g, fabs(g[i]))
+                    big_a = fmax(big_a, fabs(g[i] - mu * (y[i] - anchor[i])))
+                if big_a <= prox_solved * big_g:
+                    # Subproblem solved: move the anchor (the penalty is then
+                    # 0 and the objective d itself), trust the model more.
+                    obj += _penalty(y, anchor, mu)
+                    mu *= 0.1
+                    memcpy(&anchor[0], &y[0], m * sizeof(double))
+            if changed > 0:
+                # Rank-one updates of S, or a rebuild from its free columns
+                # when fewer. Downdates cancel: their rounding, eps times
+                # their mass, must stay far below S itself (curvatures 1e16
+                # apart, as in the proximal subproblems of LP-like problems,
+                # made an updated S garbage), and a rebuild every
+                # ``rebuild_every`` updates bounds the rest of the drift.
+                rebuild = not (changed <= n_free and updates < rebuild_every)
+                if not rebuild:
+                    mass += _update_schur(As, inv_p, new_free, free, S, cols, alphas, buf)
+                    updates += 1
+                    rebuild = mass > drift_ratio * _top(S)
+                if rebuild:
+                    for i in range(m):
+                        for j in range(m):
+                            S[i, j] = 0.0
+                    _update_schur(As, inv_p, new_free, none, S, cols, alphas, buf)
+                    updates = 0
+                    mass = 0.0
+                memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
+            if _factor(S, L) == 0:
+                if prox:
+                    # A nonsingular piece: plain Newton again, on d itself.
+                    obj += _penalty(y, anchor, mu)
+                    prox = False
+                    mu = 0.0
+            else:
+                singular = True
+                if not prox:
+                    prox = True
+                    mu = prox_start * _scale_of(S)
+                    memcpy(&anchor[0], &y[0], m * sizeof(double))
+                _factor_shifted(S, L, mu)
+            for i in range(m):
+                asc[i] = g[i] - mu * (y[i] - anchor[i])
+            _solve(L, asc, step)
+            if not _dot(step, asc) > 0.0:
+                break
+            k += 1
+        if converged:
+            memcpy(&y[0], &y_new[0], m * sizeof(double))
+            steps = k
+    o = 5 * n
+    # Views of the work arrays: they are not reused after this call.
+    return (converged, steps, work_arr[o:o + m], flags_arr[0:n].view(bool), work_arr[0:n],
+            work_arr[n:2 * n], work_arr[o + 2 * m:o + 3 * m], work_arr[o + 6 * m:o + 7 * m],
+            work_arr[2 * n:3 * n], residual, searched, singular,
+            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m])
+
+
+def kkt_diagonal(
+    const double[::1] p,
+    const double[::1] q,
+    const double[::1] lb,
+    const double[::1] ub,
+    const double[::1] b,
+    const double[::1] x,
+    const double[::1] y,
+    const double[::1] ATy,
+    const double[::1] residual,
+    const double[::1] abs_Ax,
+    const unsigned char[::1] fixed,
+):
+    """``_residuals.kkt_point`` for a diagonal P, in one pass over the variables.
+
+    Returns ``(z_box, terms)`` with ``terms`` the tuple (x'Px, q'x, b'y, low,
+    up, primal, primal_scale, dual, dual_scale): what ``kkt_point`` combines.
+    """
+    cdef Py_ssize_t n = x.shape[0], m = y.shape[0], i, j
+    z_arr = np.empty(n)
+    cdef double[::1] z = z_arr
+    cdef double px, st, xpx = 0.0, qx = 0.0, by = 0.0, low = 0.0, up = 0.0
+    cdef double primal = 0.0, primal_scale = 1.0, dual = 0.0, dual_scale = 1.0, t
+    with nogil:
+        for j in range(n):
+            px = p[j] * x[j]
+            st = px + q[j] + ATy[j]
+            z[j] = -st if fixed[j] else 0.0
+            t = fabs(st + z[j])
+            if t > dual:
+                dual = t
+            dual_scale = fmax(fmax(fmax(dual_scale, fabs(px)), fmax(fabs(q[j]), fabs(ATy[j]))),
+                              fabs(z[j]))
+            primal = fmax(primal, fmax(lb[j] - x[j], x[j] - ub[j]))
+            xpx += x[j] * px
+            qx += q[j] * x[j]
+            if z[j] < 0.0 and lb[j] > -INFINITY:
+                low += lb[j] * z[j]
+            if z[j] > 0.0 and ub[j] < INFINITY:
+                up += ub[j] * z[j]
+        for i in range(m):
+            primal = fmax(primal, fabs(residual[i]))
+            primal_scale = fmax(primal_scale, abs_Ax[i] + fabs(b[i]))
+            by += b[i] * y[i]
+    return z_arr, (xpx, qx, by, low, up, primal, primal_scale, dual, dual_scale)
+
+
+def vectors_valid(const double[::1] q, const double[::1] b, const double[::1] lb,
+                  const double[::1] ub, const double[:, ::1] A) -> bool:
+    """Whether q, b and A are finite, lb and ub free of NaN, lb < +inf,
+    ub > -inf and lb <= ub: the checks of ``_validation.normalize``, in one pass.
+
+    On False the caller runs the numpy checks, which name the argument.
+    """
+    cdef Py_ssize_t n = q.shape[0], i, j
+    cdef bint ok = True
+    with nogil:
+        for j in range(n):
+            # NaN fails every comparison, so each test is written to pass only
+            # for a valid value.
+            if not (fabs(q[j]) < INFINITY and lb[j] <= ub[j] and lb[j] < INFINITY
+                    and ub[j] > -INFINITY):
+                ok = False
+                break
+        for i in range(b.shape[0]):
+            if not fabs(b[i]) < INFINITY:
+                ok = False
+        for i in range(A.shape[0]):
+            for j in range(A.shape[1]):
+                if not fabs(A[i, j]) < INFINITY:
+                    ok = False
+    return ok

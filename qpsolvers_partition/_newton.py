@@ -1,0 +1,235 @@
+"""The partitioning step in its lean form: diagonal P, dense A.
+
+Most solves of a muscle problem are a few undamped Newton steps on the dual,
+each one a partitioning step that the Armijo test accepts at unit length. At
+muscle sizes (m ~ 30) the linear algebra of a step costs a few microseconds,
+while the same step in numpy costs some forty calls of microseconds each. So
+the steps run in a compiled kernel (``_lean.pyx``: the clipped minimiser, the
+equality residual, the dual value, rank updates of the Schur complement, its
+Cholesky factor, and the line search when the unit step fails); the numpy
+loop :func:`numpy_steps`, without the line search, is the kernel's fallback
+where it is not built and its reference in the tests.
+
+As soon as another safeguard is needed (a singular Schur complement, a
+nearly linear piece, a Newton step on one quadratic piece that does not
+converge: rounding) the loop stops and hands its last accepted point to the
+globalised iteration of ``_active_set``, which continues from there. Every
+accepted step increases the dual, so the combination keeps the guarantees of
+the globalised iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve, weighted_gram
+
+try:
+    from . import _lean
+except ImportError:  # not built (a source checkout without a compiler)
+    _lean = None
+
+#: Whether the compiled kernel is in use (else the numpy fallback, slower).
+COMPILED = _lean is not None
+
+# The line search, here and in the globalised iteration (``_active_set``).
+ARMIJO = 1e-4
+# Directional derivative still above this fraction of its initial value at the
+# unit step: d is nearly linear along the direction (the globalised iteration
+# then extends the step or looks for unboundedness).
+LINEAR = 0.5
+LINE_SEARCH_EVALS = 60
+EXTENSION = 8.0
+MAX_EXTENSIONS = 40
+# Proximal weight mu relative to the largest diagonal entry of a singular S,
+# and how well a proximal subproblem must be solved before the anchor moves.
+PROX_MU_START = 1e-2
+PROX_SOLVED = 0.1
+# Steps before the globalised iteration takes over (a lean step never cycles,
+# it is monotone, but long runs are the globalised iteration's business).
+MAX_STEPS = 50
+TINY = np.finfo(float).tiny
+# n m^2 above which the first Schur complement is a BLAS product (numpy)
+# rather than the kernel's rank-one updates; they break even near 1e5 here.
+BLAS_BUILD = 100_000
+EMPTY = np.zeros((0, 0))
+
+
+@dataclass
+class Handoff:
+    """Where the lean loop stopped: the globalised iteration starts from y.
+
+    ``y`` is in the rows scaled by ``_active_set.DualProblem``; ``steps`` is
+    the number of Newton steps taken (0: start afresh from the seed).
+    """
+
+    y: np.ndarray
+    steps: int
+    safeguards: list
+    #: The proximal term in force at y, mu/2 |y - anchor|^2 (mu = 0: none).
+    mu: float = 0.0
+    anchor: np.ndarray | None = None
+
+
+@dataclass
+class Converged:
+    """x(y) meets the row tolerance: the quantities the result needs (scaled rows)."""
+
+    y: np.ndarray
+    x: np.ndarray
+    #: The unconstrained minimiser -c / p, whose clip is x (it gives the partition).
+    u: np.ndarray
+    g: np.ndarray
+    abs_Ax: np.ndarray
+    ATy: np.ndarray
+    #: max_i |g_i| / tolerance_i (at most 1).
+    residual: float
+    steps: int
+    row_scale: np.ndarray
+    safeguards: list
+
+
+def compiled(qp) -> bool:
+    """Whether the compiled loop applies: it is built, P is diagonal, A dense with rows."""
+    return _lean is not None and qp.diag is not None and isinstance(qp.A, np.ndarray) and qp.m > 0
+
+
+def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
+    """Lean Newton steps by the compiled kernel, from the seeded partition at y = 0.
+
+    ``seed`` is a ``_box.Partition`` or None (cold: every variable free).
+    Returns :class:`Converged` or :class:`Handoff`.
+    """
+    As, scale, row_sum, b, abs_b = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
+    n = qp.n
+    if seed is None:
+        lower = upper = np.zeros(n, dtype=bool)
+    else:
+        lower, upper = seed.lower, seed.upper
+    free = ~(lower | upper | (qp.lb == qp.ub))
+    if n * qp.m**2 > BLAS_BUILD:
+        S0 = weighted_gram(As, np.where(free, 1.0 / qp.diag, 0.0))
+    else:
+        S0 = EMPTY
+    (converged, steps, y, _, x, u, g, abs_Ax, c, residual, searched, singular, mu, anchor) = (
+        _lean.newton_loop(
+            As,
+            b,
+            abs_b,
+            row_sum,
+            eps_abs * scale + TINY,
+            qp.q,
+            qp.diag,
+            qp.lb,
+            qp.ub,
+            tol,
+            lower.view(np.uint8),
+            upper.view(np.uint8),
+            S0,
+            min(max_steps, MAX_STEPS),
+            ARMIJO,
+            LINEAR,
+            EXTENSION,
+            MAX_EXTENSIONS,
+            LINE_SEARCH_EVALS,
+            REBUILD_EVERY,
+            DRIFT_RATIO,
+            PROX_MU_START,
+            PROX_SOLVED,
+        )
+    )
+    safeguards = ["line_search"] * searched + ["singular_schur"] * singular
+    if converged:
+        return Converged(y, x, u, g, abs_Ax, c - qp.q, residual, steps, scale, safeguards)
+    return Handoff(y, steps, safeguards, mu, anchor)
+
+
+def partition_of(u: np.ndarray, lb: np.ndarray, ub: np.ndarray):
+    """(lower, upper) fixed sets of the clip of u; lb = ub counts as lower."""
+    lower = (u < lb) | (lb == ub)
+    return lower, (u > ub) & ~lower
+
+
+def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int):
+    """Lean Newton steps with numpy: the kernel's fallback and reference.
+
+    A unit step without sufficient increase stops it (the kernel runs the
+    line search instead).
+
+    ``dual`` is the row-scaled ``_active_set.DualProblem`` of a diagonal P
+    with dense A; ``free`` is the free set of the point the first step starts
+    from and ``g0`` its equality residual (cold: the seeded partition's point
+    at y = 0, so that the first step lands on its KKT solution). Returns
+    :class:`Converged` or :class:`Handoff`.
+    """
+    max_steps = min(max_steps, MAX_STEPS)
+    curv = dual.curv
+    A, absA, b, abs_b, row_sum = dual.A, dual.absA, dual.b, dual.abs_b, dual.row_sum
+    q, p, inv_p, lb, ub = dual.qp.q, curv.p, curv.inv_p, curv.lb, curv.ub
+    pinned = curv.pinned if curv.pinned.any() else None
+    schur = curv._schur
+    step = _newton_direction(schur, free, g0)
+    if step is None:
+        return Handoff(y, 0, [])
+    value = s0 = None
+    for k in range(1, max_steps + 1):
+        y_new = y + step
+        c = q + A.T @ y_new
+        u = -c * inv_p
+        x = np.minimum(np.maximum(u, lb), ub)
+        g = A @ x - b
+        abs_g = np.abs(g)
+        if (abs_g <= tol * (row_sum * np.abs(x).max(initial=0.0) + abs_b) + floor).all():
+            abs_Ax = absA @ np.abs(x)
+            row_tol = tol * (abs_Ax + abs_b) + floor
+            if (abs_g <= row_tol).all():
+                residual = float((abs_g / row_tol).max())
+                return Converged(y_new, x, u, g, abs_Ax, c - q, residual, k, dual.row_scale, [])
+        new_value = 0.5 * float(x @ (p * x)) + float(c @ x) - float(y_new @ b)
+        s0 = float(step @ g0)
+        s1 = float(step @ g)
+        if not _accepted(value, new_value, s0, s1):
+            return Handoff(y, k - 1, [])
+        new_free = (u >= lb) & (u <= ub)
+        if pinned is not None:
+            new_free &= ~pinned
+        if np.array_equal(new_free, free):
+            # Newton's step is exact on one quadratic piece: a residual left is
+            # rounding, which the globalised iteration's polish deals with.
+            return Handoff(y_new, k, [])
+        y, free, g0, value = y_new, new_free, g, new_value
+        step = _newton_direction(schur, free, g)
+        if step is None or not float(step @ g) > 0.0:
+            return Handoff(y, k, [])
+    return Handoff(y, max_steps, [])
+
+
+def _accepted(value, new_value, s0: float, s1: float) -> bool:
+    """The unit step's line-search test, as the globalised iteration applies it.
+
+    ``value`` is None for the first step, which goes from a partition's KKT
+    point rather than from x(y): like the globalised iteration's first step,
+    it is taken whatever its length.
+    """
+    if value is None:
+        return True
+    if s1 >= 0.0:
+        return s1 <= LINEAR * s0
+    change = new_value - value
+    if abs(change) <= 1e3 * np.finfo(float).eps * abs(value):
+        change = 0.5 * (s0 + s1)
+    return change >= ARMIJO * s0
+
+
+def _newton_direction(schur, free: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+    """S^-1 g for S = A_F P_FF^-1 A_F', or None when S is numerically singular."""
+    S = schur(free)
+    top = S.diagonal().max()
+    if not top > 0.0:
+        return None
+    factor = cholesky(S)
+    if factor is None or factor.diagonal().min() ** 2 <= RANK_TOL * top:
+        return None
+    return cholesky_solve(factor, g)

@@ -1,0 +1,152 @@
+"""The compiled kernel (``_lean.pyx``) against its numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from problems import qpsolvers_kkt_rel, random_problem, solve
+from test_muscles import as_problem
+
+from comparisons.corpora.synthetic import muscle_problem
+from qpsolvers_partition import _newton, _residuals, _validation
+from qpsolvers_partition._active_set import Settings, solve_dual
+from qpsolvers_partition._validation import normalize
+
+lean = pytest.importorskip("qpsolvers_partition._lean", reason="compiled kernel not built")
+
+
+def _solve_both(problem, monkeypatch):
+    """solve_dual with the kernel, then with the numpy loop."""
+    qp = normalize(*problem.unpack())
+    compiled = solve_dual(qp, Settings())
+    with monkeypatch.context() as patch:
+        patch.setattr(_newton, "_lean", None)
+        reference = solve_dual(qp, Settings())
+    return compiled, reference
+
+
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 40),
+    m=st.integers(1, 8),
+    load=st.sampled_from([0.1, 1.0, 10.0]),
+    fixed=st.integers(0, 3),
+    infinite=st.sampled_from([0.0, 0.3]),
+)
+def test_kernel_and_numpy_loop_agree(seed, n, m, load, fixed, infinite):
+    """Both paths reach the solution, to the accuracy the solver promises.
+
+    Both stop at the same row tolerance (1e-12 relative), which fixes x only
+    to that tolerance times the conditioning of the final KKT system: seen
+    3.5e-10 apart on an n = 6, m = 3 problem with three pinned variables,
+    where the kernel's x was 1.6e-11 from DAQP's. So: the same status, both
+    points KKT to 1e-9 by qpsolvers' own residuals, and x within the 1e-8 the
+    property tests demand against peers.
+    """
+    problem = random_problem(seed, n, min(m, n), load=load, fixed=fixed, infinite=infinite)
+    compiled = solve(problem)
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        monkeypatch.setattr(_newton, "_lean", None)
+        reference = solve(problem)
+    assert compiled.extras["status"] == reference.extras["status"]
+    if reference.found:
+        assert qpsolvers_kkt_rel(compiled) <= 1e-9
+        assert qpsolvers_kkt_rel(reference) <= 1e-9
+        scale = 1.0 + np.abs(reference.x).max()
+        np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-8 * scale)
+
+
+def test_kernel_takes_the_same_steps_on_muscle_problems(monkeypatch):
+    for load in ("light", "heavy", "near_limit"):
+        problem = as_problem(muscle_problem(0, load))
+        compiled, reference = _solve_both(problem, monkeypatch)
+        assert compiled.status == reference.status == "optimal"
+        assert compiled.iterations == reference.iterations
+        np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 64])
+def test_offdiagonal_scan_matches_numpy(n):
+    rng = np.random.default_rng(n)
+    P = np.diag(rng.uniform(1.0, 2.0, n))
+    assert not lean.offdiagonal_nonzero(P)
+    if n < 2:
+        return
+    for value in (1e-300, -3.0, np.nan, np.inf):
+        Q = P.copy()
+        Q[rng.integers(n), (rng.integers(n - 1) + 1) % n] = value
+        Q[np.diag_indices(n)] = P.diagonal()
+        expected = bool(Q[~np.eye(n, dtype=bool)].any()) or np.isnan(Q).any()
+        assert lean.offdiagonal_nonzero(Q) == expected
+    Q = P.copy()
+    Q[0, 1] = -0.0  # a zero
+    assert not lean.offdiagonal_nonzero(Q)
+
+
+def test_offdiagonal_scan_and_fallback_agree_on_views(monkeypatch):
+    P = np.diag(np.arange(1.0, 7.0))[::1, ::1].T  # a Fortran-ordered view
+    assert not _validation._offdiagonal_nonzero(P)
+    monkeypatch.setattr(_validation, "_lean", None)
+    assert not _validation._offdiagonal_nonzero(P)
+    P = P.copy()
+    P[2, 4] = 1.0
+    assert _validation._offdiagonal_nonzero(P)
+
+
+def test_kkt_terms_match_numpy(monkeypatch):
+    for seed in range(20):
+        problem = random_problem(seed, 25, 5, load=5.0, infinite=0.2)
+        compiled = solve(problem)
+        with monkeypatch.context() as patch:
+            patch.setattr(_residuals, "_lean", None)
+            reference = solve(problem)
+        assert compiled.found and reference.found
+        np.testing.assert_array_equal(compiled.z_box, reference.z_box)
+        # Residuals are at rounding level, summed in another order: equal to
+        # rounding of the terms they are made of (|b'y|, |q'x| ~ 1 to 100).
+        for key, value in reference.extras["kkt"].items():
+            assert compiled.extras["kkt"][key] == pytest.approx(value, rel=1e-12, abs=1e-12)
+        assert compiled.obj == pytest.approx(reference.obj, rel=1e-14)
+
+
+def test_non_contiguous_inputs():
+    base = random_problem(3, 30, 4, load=3.0)
+    expected = solve(base)
+    wide = np.zeros((base.A.shape[0], 2 * base.A.shape[1]))
+    wide[:, ::2] = base.A
+    strided = type(base)(
+        base.P,
+        np.repeat(base.q, 2)[::2],
+        A=np.asfortranarray(wide[:, ::2]),
+        b=base.b,
+        lb=np.repeat(base.lb, 2)[::2],
+        ub=np.repeat(base.ub, 2)[::2],
+    )
+    got = solve(strided)
+    assert got.found
+    np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["q", "b", "lb", "ub", "A"])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_fused_vector_check_agrees_with_numpy(name, value):
+    rng = np.random.default_rng(0)
+    n, m = 6, 3
+    data = {
+        "q": rng.standard_normal(n),
+        "b": rng.standard_normal(m),
+        "lb": np.full(n, -1.0),
+        "ub": np.full(n, 1.0),
+        "A": rng.standard_normal((m, n)),
+    }
+    assert lean.vectors_valid(data["q"], data["b"], data["lb"], data["ub"], data["A"])
+    data[name].flat[2] = value
+    args = (data["q"], data["A"], data["b"], data["lb"], data["ub"])
+    try:
+        _validation._check_vectors(*args)
+        valid = True
+    except ValueError:
+        valid = False
+    assert lean.vectors_valid(data["q"], data["b"], data["lb"], data["ub"], data["A"]) == valid
