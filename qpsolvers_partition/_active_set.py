@@ -52,6 +52,7 @@ from ._kkt import (
 )
 from ._newton import (
     ARMIJO,
+    CERTIFICATE_MARGIN,
     EXTENSION,
     LINE_SEARCH_EVALS,
     LINEAR,
@@ -61,9 +62,6 @@ from ._newton import (
 )
 from ._sparse_curvature import SparseCurvature
 from ._validation import BoxQP
-
-# Relative margin of a Farkas certificate that rounding cannot explain.
-CERTIFICATE_MARGIN = 1e-9
 
 
 @dataclass

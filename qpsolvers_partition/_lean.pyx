@@ -25,6 +25,9 @@ from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
 
 import numpy as np
 
+# Why the loop stopped without converging (the last item it returns).
+STOPS = ("converged or max_steps", "nearly linear", "line search without increase",
+         "rounding on one piece", "infeasible", "not an ascent direction")
 # Must match _kkt.RANK_TOL (the other constants are passed in by _newton).
 cdef double RANK_TOL = 1e-14
 
@@ -302,6 +305,34 @@ cdef bint _converged(const double[:, ::1] As, const double[::1] x, const double[
     return True
 
 
+cdef double _certificate_margin(const double[:, ::1] As, const double[::1] lb,
+                               const double[::1] ub, const double[::1] b,
+                               const double[::1] w, double[::1] v) noexcept nogil:
+    """``_active_set.DualProblem.certificate_margin``: > 0 proves infeasibility."""
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef double vj, size, term, gap = 0.0, scale = 0.0
+    for j in range(n):
+        v[j] = 0.0
+    _times_transpose(As, w, v)
+    for j in range(n):
+        size = 0.0
+        for i in range(m):
+            size += fabs(As[i, j]) * fabs(w[i])
+        vj = v[j]
+        # Entries of A'w at rounding level are zeros (w in a left null space).
+        if fabs(vj) <= 1e-13 * size or vj == 0.0:
+            continue
+        term = vj * (lb[j] if vj > 0.0 else ub[j])
+        if not fabs(term) < INFINITY:
+            return -INFINITY
+        gap += term
+        scale += fabs(term)
+    for i in range(m):
+        gap -= w[i] * b[i]
+        scale += fabs(w[i]) * fabs(b[i])
+    return gap / scale if scale > 0.0 else 0.0
+
+
 cdef double _dot(const double[::1] a, const double[::1] b) noexcept nogil:
     cdef Py_ssize_t i
     cdef double s = 0.0
@@ -355,6 +386,7 @@ def newton_loop(
     double drift_ratio,
     double prox_start,
     double prox_solved,
+    double certificate_margin,
 ):
     """Globalised Newton steps on the dual; see ``_newton`` and ``_active_set``.
 
@@ -383,6 +415,7 @@ def newton_loop(
     cdef double obj = 0.0, new_obj, mu = 0.0, big_g, big_a, big_y, last_g = 0.0, last_y = 0.0
     cdef double mass = 0.0
     cdef bint rebuild
+    cdef int stop = 0
     cdef double t, ta, tb, sa, sb, sc, best_t, best_v, v
     cdef double eps = DBL_EPSILON
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
@@ -516,6 +549,7 @@ def newton_loop(
                         break
             if not ok:
                 steps = k - 1
+                stop = 1 if s1 >= 0.0 else 2
                 break
             first = 0
             changed = 0
@@ -531,16 +565,22 @@ def newton_loop(
             if changed == 0 and unit and not prox:
                 # Newton's full step is exact on one quadratic piece: what is
                 # left is rounding, the globalised iteration's business.
+                stop = 3
                 break
+            # The residual measure of _active_set: |g_i| over the cheap row
+            # tolerance (xmax is that of the accepted point).
             big_g = 0.0
             big_y = 0.0
             for i in range(m):
-                big_g = fmax(big_g, fabs(g[i]))
+                big_g = fmax(big_g, fabs(g[i]) / (tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]))
                 big_y = fmax(big_y, fabs(y[i]))
-            if k > 1 and big_g >= 0.5 * last_g and big_y > 2.0 * last_y:
-                # y grows while the residual does not contract: the sign of an
-                # infeasible problem, whose certificate the globalised
-                # iteration looks for.
+            if k > 1 and big_g >= 0.5 * last_g and big_y > 2.0 * last_y and (
+                _certificate_margin(As, lb, ub, b, y, alphas) > certificate_margin
+                or _certificate_margin(As, lb, ub, b, g, alphas) > certificate_margin
+            ):
+                # y grows while the residual does not contract, and y or g
+                # proves infeasibility: the globalised iteration returns it.
+                stop = 4
                 break
             last_g, last_y = big_g, big_y
             if prox:
@@ -592,6 +632,7 @@ def newton_loop(
                 asc[i] = g[i] - mu * (y[i] - anchor[i])
             _solve(L, asc, step)
             if not _dot(step, asc) > 0.0:
+                stop = 5
                 break
             k += 1
         if converged:
@@ -602,7 +643,7 @@ def newton_loop(
     return (converged, steps, work_arr[o:o + m], flags_arr[0:n].view(bool), work_arr[0:n],
             work_arr[n:2 * n], work_arr[o + 2 * m:o + 3 * m], work_arr[o + 6 * m:o + 7 * m],
             work_arr[2 * n:3 * n], residual, searched, singular,
-            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m])
+            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop])
 
 
 def kkt_diagonal(

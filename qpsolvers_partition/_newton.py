@@ -47,6 +47,8 @@ MAX_EXTENSIONS = 40
 # and how well a proximal subproblem must be solved before the anchor moves.
 PROX_MU_START = 1e-2
 PROX_SOLVED = 0.1
+# Relative margin of a Farkas certificate that rounding cannot explain.
+CERTIFICATE_MARGIN = 1e-9
 # Steps before the globalised iteration takes over (a lean step never cycles,
 # it is monotone, but long runs are the globalised iteration's business).
 MAX_STEPS = 50
@@ -71,6 +73,8 @@ class Handoff:
     #: The proximal term in force at y, mu/2 |y - anchor|^2 (mu = 0: none).
     mu: float = 0.0
     anchor: np.ndarray | None = None
+    #: Why the lean loop stopped (for diagnosis).
+    reason: str = ""
 
 
 @dataclass
@@ -113,37 +117,52 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         S0 = weighted_gram(As, np.where(free, 1.0 / qp.diag, 0.0))
     else:
         S0 = EMPTY
-    (converged, steps, y, _, x, u, g, abs_Ax, c, residual, searched, singular, mu, anchor) = (
-        _lean.newton_loop(
-            As,
-            b,
-            abs_b,
-            row_sum,
-            eps_abs * scale + TINY,
-            qp.q,
-            qp.diag,
-            qp.lb,
-            qp.ub,
-            tol,
-            lower.view(np.uint8),
-            upper.view(np.uint8),
-            S0,
-            min(max_steps, MAX_STEPS),
-            ARMIJO,
-            LINEAR,
-            EXTENSION,
-            MAX_EXTENSIONS,
-            LINE_SEARCH_EVALS,
-            REBUILD_EVERY,
-            DRIFT_RATIO,
-            PROX_MU_START,
-            PROX_SOLVED,
-        )
+    (
+        converged,
+        steps,
+        y,
+        _,
+        x,
+        u,
+        g,
+        abs_Ax,
+        c,
+        residual,
+        searched,
+        singular,
+        mu,
+        anchor,
+        stop,
+    ) = _lean.newton_loop(
+        As,
+        b,
+        abs_b,
+        row_sum,
+        eps_abs * scale + TINY,
+        qp.q,
+        qp.diag,
+        qp.lb,
+        qp.ub,
+        tol,
+        lower.view(np.uint8),
+        upper.view(np.uint8),
+        S0,
+        min(max_steps, MAX_STEPS),
+        ARMIJO,
+        LINEAR,
+        EXTENSION,
+        MAX_EXTENSIONS,
+        LINE_SEARCH_EVALS,
+        REBUILD_EVERY,
+        DRIFT_RATIO,
+        PROX_MU_START,
+        PROX_SOLVED,
+        CERTIFICATE_MARGIN,
     )
     safeguards = ["line_search"] * searched + ["singular_schur"] * singular
     if converged:
         return Converged(y, x, u, g, abs_Ax, c - qp.q, residual, steps, scale, safeguards)
-    return Handoff(y, steps, safeguards, mu, anchor)
+    return Handoff(y, steps, safeguards, mu, anchor, stop)
 
 
 def partition_of(u: np.ndarray, lb: np.ndarray, ub: np.ndarray):
