@@ -12,25 +12,18 @@ the same problems, measured side by side in one run.
 from __future__ import annotations
 
 import argparse
-import time
 import warnings
 
 import numpy as np
 import qpsolvers
 
-from . import solvers
+from . import bench
 from .corpora.synthetic import muscle_problem
 
 # The reference is held tighter than the peers' "high" settings: 1e-12, so
 # that 1e-8 agreement tests partition and not DAQP's own tolerance.
 REFERENCE = dict(primal_tol=1e-12, dual_tol=1e-12)
 TIMED_PEERS = ("daqp", "osqp", "clarabel", "proxqp")
-
-
-def _settings(name: str) -> dict:
-    """Partition at its defaults, peers at the harness's high-accuracy settings."""
-    label = solvers.DEFAULT if name == solvers.REFERENCE else solvers.HIGH
-    return solvers.settings_for(name, label)
 
 
 def problem_of(seed: int, load: str) -> qpsolvers.Problem:
@@ -62,18 +55,6 @@ def stress(count: int, load: str) -> dict:
     return dict(failures=failures, iterations=np.array(iterations), safeguards=safeguards, dx=dx)
 
 
-def median_times(problems, solvers, repeats: int) -> dict:
-    """Median wall time per solver, calls interleaved so load drifts hit all alike."""
-    times = {name: [] for name in solvers}
-    for _ in range(repeats):
-        for problem in problems:
-            for name in solvers:
-                start = time.perf_counter()
-                qpsolvers.solve_problem(problem, solver=name, **_settings(name))
-                times[name].append(time.perf_counter() - start)
-    return {name: float(np.median(t)) for name, t in times.items()}
-
-
 def main(argv=None) -> int:
     import qpsolvers_partition  # noqa: F401  (registers "partition")
 
@@ -100,7 +81,9 @@ def main(argv=None) -> int:
     solvers = ["partition"] + [s for s in TIMED_PEERS if s in qpsolvers.available_solvers]
     for load in ("light", "near_limit"):
         problems = [problem_of(seed, load) for seed in range(10)]
-        med = median_times(problems, solvers, args.timing_repeats)
+        # Solvers take turns problem by problem, as in the bench (see there why).
+        per_problem = bench.median_times(problems, solvers, args.timing_repeats)
+        med = {name: float(np.nanmedian(t)) for name, t in per_problem.items()}
         cells = "  ".join(
             f"{name} {1e3 * t:.3f} ms ({t / med['partition']:.0f}x)" for name, t in med.items()
         )
