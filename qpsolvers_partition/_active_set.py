@@ -194,18 +194,22 @@ class DualProblem:
 
     def certificate_margin(self, w: np.ndarray) -> float:
         """min over the box of w'Ax minus w'b, relative to its terms (> 0 proves infeasibility)."""
-        lb, ub = self.qp.lb, self.qp.ub
-        v = self.A.T @ w
-        # Entries of A'w at rounding level are zeros (w is then in a left null space).
-        v = np.where(np.abs(v) <= 1e-13 * (self.absA.T @ np.abs(w)), 0.0, v)
-        with np.errstate(invalid="ignore"):
-            vertex = np.where(v > 0.0, lb, np.where(v < 0.0, ub, 0.0))
-            terms = v * vertex
-        if np.isnan(terms).any() or np.isinf(terms).any():
-            return -np.inf
-        gap = terms.sum() - w @ self.b
-        scale = np.abs(terms).sum() + np.abs(w) @ np.abs(self.b)
-        return gap / scale if scale > 0 else 0.0
+        return certificate_margin(self.A, self.absA, self.b, self.qp.lb, self.qp.ub, w)
+
+
+def certificate_margin(A, absA, b: np.ndarray, lb: np.ndarray, ub: np.ndarray, w) -> float:
+    """min over lb <= x <= ub of w'Ax - w'b, relative to its terms (Farkas: > 0, infeasible)."""
+    v = A.T @ w
+    # Entries of A'w at rounding level are zeros (w is then in a left null space).
+    v = np.where(np.abs(v) <= 1e-13 * (absA.T @ np.abs(w)), 0.0, v)
+    with np.errstate(invalid="ignore"):
+        vertex = np.where(v > 0.0, lb, np.where(v < 0.0, ub, 0.0))
+        terms = v * vertex
+    if np.isnan(terms).any() or np.isinf(terms).any():
+        return -np.inf
+    gap = terms.sum() - w @ b
+    scale = np.abs(terms).sum() + np.abs(w) @ np.abs(b)
+    return gap / scale if scale > 0 else 0.0
 
 
 def _line_search(

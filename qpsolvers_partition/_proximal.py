@@ -47,7 +47,7 @@ import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
-from ._active_set import CERTIFICATE_MARGIN, Result, Settings, solve_dual
+from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
 from ._box import Partition
 from ._kkt import clip_to_box, partition_system, solve_augmented, weighted_gram
 from ._residuals import kkt_point
@@ -406,24 +406,15 @@ def _subproblem(
 def _farkas(qp: BoxQP, w: np.ndarray) -> np.ndarray | None:
     """w scaled to unit max-norm if min over the box of w'Ax exceeds w'b, else None.
 
-    The same test as the dual iteration's certificates: entries of A'w at
-    rounding level count as zero, and the margin must beat rounding.
+    The test of the dual iteration's certificates (``certificate_margin``).
     """
     size = float(np.max(np.abs(w), initial=0.0))
     if not np.isfinite(size) or size == 0.0:
         return None
     w = w / size
-    A = qp.A
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
-    v = A.T @ w
-    v = np.where(np.abs(v) <= 1e-13 * (absA.T @ np.abs(w)), 0.0, v)
-    with np.errstate(invalid="ignore"):
-        terms = v * np.where(v > 0.0, qp.lb, np.where(v < 0.0, qp.ub, 0.0))
-    if not np.isfinite(terms).all():
-        return None
-    gap = terms.sum() - w @ qp.b
-    scale = np.abs(terms).sum() + np.abs(w) @ np.abs(qp.b)
-    return w if scale > 0.0 and gap > CERTIFICATE_MARGIN * scale else None
+    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    margin = certificate_margin(qp.A, absA, qp.b, qp.lb, qp.ub, w)
+    return w if margin > CERTIFICATE_MARGIN else None
 
 
 def _done(x, y, part, inner, k, safeguards, res) -> Result:
