@@ -163,8 +163,7 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
     if spa.issparse(P):
         _check_finite(P.data, "P")
         if not _stored_offdiagonal_nonzero(P):
-            diag = P.diagonal().copy()
-            return diag, None, _singular(diag)
+            return _diagonal_curvature(P.diagonal().copy())
         # A definite P stays sparse (its box QPs factor sparse P_FF); a
         # semidefinite or doubtful one gets the dense analysis below.
         definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
@@ -172,9 +171,7 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
             return None, definite, False
         P = P.toarray()
     if not _offdiagonal_nonzero(P):
-        diag = P.diagonal().copy()
-        _check_finite(diag, "P")
-        return diag, None, _singular(diag)
+        return _diagonal_curvature(P.diagonal().copy())
     _check_finite(P, "P")
     scale = max(1.0, np.abs(P).max())
     asym = np.abs(P - P.T).max()
@@ -194,13 +191,21 @@ def _singular(eig: np.ndarray) -> bool:
     rounding noise of a semidefinite P (the proximal subproblems add a shift
     far larger); anything more negative is a non-convex problem.
     """
-    top = max(np.abs(eig).max(initial=0.0), 1e-300)
-    if eig.min(initial=1.0) < -SINGULAR_TOL * top:
+    low = float(eig.min(initial=1.0))
+    top = max(abs(low), float(eig.max(initial=0.0)), 1e-300)
+    if low < -SINGULAR_TOL * top:
         raise ValueError(
-            f"P is not positive semidefinite (eigenvalue {eig.min():.3g}); "
-            "the problem is not convex"
+            f"P is not positive semidefinite (eigenvalue {low:.3g}); the problem is not convex"
         )
-    return bool(eig.min(initial=1.0) <= SINGULAR_TOL * top)
+    return low <= SINGULAR_TOL * top
+
+
+def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
+    """The analysis of a diagonal P: finite entries, then definite or semidefinite."""
+    # min and max propagate NaN and show inf: two reductions check everything.
+    if not (np.isfinite(diag.min(initial=0.0)) and np.isfinite(diag.max(initial=0.0))):
+        raise ValueError("P contains NaN or infinite entries")
+    return diag, None, _singular(diag)
 
 
 def _singular_dense(P: np.ndarray) -> bool:
@@ -240,9 +245,7 @@ def normalize(
     n = q.shape[0]
     if curvature is None and _only_main_diagonal(P, n):
         # The usual sparse diagonal, scipy.sparse.diags(p): no conversion.
-        diag = np.ascontiguousarray(P.diagonal(), dtype=float)
-        _check_finite(diag, "P")
-        curvature = (diag, None, _singular(diag))
+        curvature = _diagonal_curvature(np.ascontiguousarray(P.diagonal(), dtype=float))
     else:
         P = _as_matrix(P, "P", (n, n), check_finite=False)
     if A is None:
