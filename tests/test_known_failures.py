@@ -1,9 +1,43 @@
-"""Problems the solver does not solve yet, found by the stress profile.
+"""Problems the solver does not solve yet.
 
 Each entry is an honest ``found=False`` (never a wrong answer), recorded as a
 strict xfail so that a fix shows up as an unexpected pass and the entry moves
-to the regular tests. None is known at present: the LP-like stall of issue 5
+to the regular tests. The LP-like stall of session 1
 (``psd_problem(0, 16, 11, 0, False)``) is solved since the proximal loop
 became the proximal method of multipliers, and is now
 ``test_semidefinite.test_linear_program_16x11_matches_highs``.
 """
+
+import numpy as np
+import pytest
+import qpsolvers
+from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve
+
+
+def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Problem:
+    """A diagonal P with entries 10^-e, 1 and 10^e (cond(P) = 10^2e), n = 40, m = 6.
+
+    Found by an ad-hoc sweep in session 2: at cond(P) = 1e16, 38 of 60 such
+    problems end ``stalled`` (the Schur complement is dominated by the
+    variables of curvature 1e-8), where DAQP solves all 38; at 1e12, 1 of 60;
+    at 1e8 and below, none.
+    """
+    base = random_problem(seed, 40, 6, load=3.0)
+    p = 10.0 ** np.random.default_rng(seed).choice([-exponent, 0.0, exponent], 40)
+    return qpsolvers.Problem(
+        np.diag(p), base.q * np.sqrt(p), A=base.A, b=base.b, lb=base.lb, ub=base.ub
+    )
+
+
+@pytest.mark.xfail(strict=True, reason="cond(P) = 1e16 diagonal P stalls at its rounding floor")
+def test_wide_curvature_range_solves():
+    assert solve(wide_curvature_problem(1)).found
+
+
+def test_wide_curvature_failure_is_honest():
+    problem = wide_curvature_problem(1)
+    sol = solve(problem)
+    assert not sol.found and sol.x is None and sol.extras["status"] in ("stalled", "max_iter")
+    if "daqp" in qpsolvers.available_solvers:
+        peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+        assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable
