@@ -27,6 +27,11 @@ Matrix = np.ndarray | spa.spmatrix | spa.sparray
 SYMMETRY_TOL = 1e-12
 # Eigenvalues below this fraction of the largest one make P singular.
 SINGULAR_TOL = 1e-13
+# A diagonal entry is data, not a computed eigenvalue: only one below this
+# fraction of the largest (or zero) makes P singular. The dual iteration works
+# with 1/p_j exactly; measured: curvatures 1e-8..1e8 (cond 1e16) solve on the
+# definite path, and stalled in the proximal loop when taken for zeros.
+DIAGONAL_SINGULAR_TOL = 1e-24
 
 
 @dataclass
@@ -184,7 +189,7 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
     return None, P, _singular_dense(P)
 
 
-def _singular(eig: np.ndarray) -> bool:
+def _singular(eig: np.ndarray, tol: float = SINGULAR_TOL) -> bool:
     """Whether the eigenvalues ``eig`` make P singular; raise when P is indefinite.
 
     Eigenvalues within ``SINGULAR_TOL`` of zero, relative to the largest, are
@@ -197,7 +202,7 @@ def _singular(eig: np.ndarray) -> bool:
         raise ValueError(
             f"P is not positive semidefinite (eigenvalue {low:.3g}); the problem is not convex"
         )
-    return low <= SINGULAR_TOL * top
+    return low <= tol * top
 
 
 def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
@@ -205,7 +210,7 @@ def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
     # min and max propagate NaN and show inf: two reductions check everything.
     if not (np.isfinite(diag.min(initial=0.0)) and np.isfinite(diag.max(initial=0.0))):
         raise ValueError("P contains NaN or infinite entries")
-    return diag, None, _singular(diag)
+    return diag, None, _singular(diag, DIAGONAL_SINGULAR_TOL)
 
 
 def _singular_dense(P: np.ndarray) -> bool:

@@ -17,10 +17,13 @@ from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve
 def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Problem:
     """A diagonal P with entries 10^-e, 1 and 10^e (cond(P) = 10^2e), n = 40, m = 6.
 
-    Found by an ad-hoc sweep in session 2: at cond(P) = 1e16, 38 of 60 such
-    problems end ``stalled`` (the Schur complement is dominated by the
-    variables of curvature 1e-8), where DAQP solves all 38; at 1e12, 1 of 60;
-    at 1e8 and below, none.
+    Found by an ad-hoc sweep in session 2. At cond(P) = 1e16, 38 of 60 such
+    problems first ended ``stalled``: curvatures of 1e-8 were taken for zeros
+    and sent to the proximal loop. Since a diagonal entry counts as zero only
+    below 1e-24 of the largest, 16 of 60 still fail, now on the definite path
+    (``max_iter`` or ``stalled`` after proximal steps on singular pieces of
+    the dual), where DAQP solves all 16; at cond 1e12, 1 of 60; at 1e8 and
+    below, none.
     """
     base = random_problem(seed, 40, 6, load=3.0)
     p = 10.0 ** np.random.default_rng(seed).choice([-exponent, 0.0, exponent], 40)
@@ -31,11 +34,11 @@ def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Proble
 
 @pytest.mark.xfail(strict=True, reason="cond(P) = 1e16 diagonal P stalls at its rounding floor")
 def test_wide_curvature_range_solves():
-    assert solve(wide_curvature_problem(1)).found
+    assert solve(wide_curvature_problem(2)).found
 
 
 def test_wide_curvature_failure_is_honest():
-    problem = wide_curvature_problem(1)
+    problem = wide_curvature_problem(2)
     sol = solve(problem)
     assert not sol.found and sol.x is None and sol.extras["status"] in ("stalled", "max_iter")
     if "daqp" in qpsolvers.available_solvers:

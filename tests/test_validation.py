@@ -143,3 +143,23 @@ def test_sparse_diagonal_P_of_every_format():
         solve(qpsolvers.Problem(spa.diags(bad), base.q, A=base.A, b=base.b, lb=base.lb))
     with pytest.raises(ValueError, match="P has shape"):
         solve(qpsolvers.Problem(spa.diags(p[:-1]), base.q, A=base.A, b=base.b))
+
+
+def test_tiny_diagonal_curvature_is_curvature():
+    """Diagonal entries 1e-8 next to 1e8 are data, not rounding: the definite path."""
+    from problems import PEERS, qpsolvers_kkt_rel
+    from test_known_failures import wide_curvature_problem
+
+    from qpsolvers_partition._validation import normalize
+
+    problem = wide_curvature_problem(1)
+    assert not normalize(*problem.unpack()).singular
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-9
+    # x is poorly determined along curvature 1e-8 (DAQP's x is 2e-5 away,
+    # with dual residual and gap 2e-6 where partition's are 3e-12 and 0): the
+    # objective is what a peer can confirm.
+    peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert sol.obj <= peer.obj + 1e-12 * abs(peer.obj)
+    P = np.diag([1.0, 1e-30, 2.0])  # far below 1e-24 of the largest: a zero
+    assert normalize(P, np.ones(3), lb=np.zeros(3), ub=np.ones(3)).singular
