@@ -39,6 +39,12 @@ class Partition:
         return ~(self.lower | self.upper)
 
 
+def clip_partition(u: np.ndarray, lb: np.ndarray, ub: np.ndarray, pinned: np.ndarray) -> Partition:
+    """The fixed set of clip(u, lb, ub); variables with lb = ub (``pinned``) count as lower."""
+    lower = (u < lb) | pinned
+    return Partition(lower, (u > ub) & ~lower)
+
+
 @dataclass
 class BoxPoint:
     """x(y), its partition and the curvature data the Newton step needs."""
@@ -70,12 +76,7 @@ class DiagonalCurvature:
     def minimize(self, c: np.ndarray, warm: Partition | None = None) -> BoxPoint:
         unconstrained = -c * self.inv_p
         x = np.minimum(np.maximum(unconstrained, self.lb), self.ub)
-        return BoxPoint(x, self.partition_of(unconstrained))
-
-    def partition_of(self, unconstrained: np.ndarray) -> Partition:
-        """Fixed set of the clip of the unconstrained minimiser -c / p."""
-        lower = (unconstrained < self.lb) | self.pinned
-        return Partition(lower, (unconstrained > self.ub) & ~lower)
+        return BoxPoint(x, clip_partition(unconstrained, self.lb, self.ub, self.pinned))
 
     def on_partition(self, c: np.ndarray, part: Partition) -> BoxPoint:
         x = np.where(part.lower, self.lb, np.where(part.upper, self.ub, -c * self.inv_p))

@@ -5,9 +5,10 @@ At muscle sizes (m ~ 30 rows, n ~ 500 variables) one Newton step is about
 40k flops, a few microseconds, while the same step written with numpy costs
 some 40 calls of 2-5 microseconds each. This kernel runs the steps of
 ``_newton.numpy_steps`` without returning to Python, with the same tests,
-plus the line search of ``_active_set`` where the numpy loop would stop;
-``tests/test_lean.py`` checks that both give the same answers. The Cholesky factorisation is LAPACK's, from scipy
-(no new library); the products are plain loops, because a threaded BLAS
+plus the line search and the proximal steps of ``_active_set`` where the
+numpy loop would stop; ``tests/test_lean.py`` checks that both give the same
+answers. The Cholesky factorisation is LAPACK's, from scipy (no new
+library); the products are plain loops, because a threaded BLAS
 costs more in thread wake-ups than these small products take, and far more
 on a busy machine.
 
@@ -402,7 +403,7 @@ def newton_loop(
     A nearly linear piece, a line search without increase, a Newton step on
     one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
 
-    Returns ``(converged, steps, y, free, x, u, g, abs_Ax, c, residual,
+    Returns ``(converged, steps, y, x, u, g, abs_Ax, c, residual,
     searched, singular, mu, anchor)``; when not converged only ``steps``,
     ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
     the proximal term in force there: mu = 0 when none). ``searched``,
@@ -640,7 +641,7 @@ def newton_loop(
             steps = k
     o = 5 * n
     # Views of the work arrays: they are not reused after this call.
-    return (converged, steps, work_arr[o:o + m], flags_arr[0:n].view(bool), work_arr[0:n],
+    return (converged, steps, work_arr[o:o + m], work_arr[0:n],
             work_arr[n:2 * n], work_arr[o + 2 * m:o + 3 * m], work_arr[o + 6 * m:o + 7 * m],
             work_arr[2 * n:3 * n], residual, searched, singular,
             mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop])

@@ -6,16 +6,18 @@ muscle sizes (m ~ 30) the linear algebra of a step costs a few microseconds,
 while the same step in numpy costs some forty calls of microseconds each. So
 the steps run in a compiled kernel (``_lean.pyx``: the clipped minimiser, the
 equality residual, the dual value, rank updates of the Schur complement, its
-Cholesky factor, and the line search when the unit step fails); the numpy
-loop :func:`numpy_steps`, without the line search, is the kernel's fallback
-where it is not built and its reference in the tests.
+Cholesky factor, the line search when the unit step fails and proximal steps
+on singular pieces); the numpy loop :func:`numpy_steps`, without those two
+safeguards, is the kernel's fallback where it is not built and its reference
+in the tests.
 
-As soon as another safeguard is needed (a singular Schur complement, a
-nearly linear piece, a Newton step on one quadratic piece that does not
-converge: rounding) the loop stops and hands its last accepted point to the
-globalised iteration of ``_active_set``, which continues from there. Every
-accepted step increases the dual, so the combination keeps the guarantees of
-the globalised iteration.
+As soon as another safeguard is needed (for the numpy loop also a singular
+Schur complement or a failed unit step; for both a nearly linear piece, a
+certificate of infeasibility, a Newton step on one quadratic piece that does
+not converge: rounding) the loop stops and hands its last accepted point,
+and its proximal term, to the globalised iteration of ``_active_set``, which
+continues from there. Every accepted step increases the maximised function,
+so the combination keeps the guarantees of the globalised iteration.
 """
 
 from __future__ import annotations
@@ -112,8 +114,8 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         lower = upper = np.zeros(n, dtype=bool)
     else:
         lower, upper = seed.lower, seed.upper
-    free = ~(lower | upper | (qp.lb == qp.ub))
     if n * qp.m**2 > BLAS_BUILD:
+        free = ~(lower | upper | (qp.lb == qp.ub))
         S0 = weighted_gram(As, np.where(free, 1.0 / qp.diag, 0.0))
     else:
         S0 = EMPTY
@@ -121,7 +123,6 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         converged,
         steps,
         y,
-        _,
         x,
         u,
         g,
@@ -163,12 +164,6 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     if converged:
         return Converged(y, x, u, g, abs_Ax, c - qp.q, residual, steps, scale, safeguards)
     return Handoff(y, steps, safeguards, mu, anchor, stop)
-
-
-def partition_of(u: np.ndarray, lb: np.ndarray, ub: np.ndarray):
-    """(lower, upper) fixed sets of the clip of u; lb = ub counts as lower."""
-    lower = (u < lb) | (lb == ub)
-    return lower, (u > ub) & ~lower
 
 
 def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int):

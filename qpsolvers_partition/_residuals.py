@@ -5,12 +5,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as spa
 
+from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._validation import BoxQP
-
-try:
-    from . import _lean
-except ImportError:  # the compiled kernel is not built
-    _lean = None
 
 
 def kkt_point(

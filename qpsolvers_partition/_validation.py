@@ -14,12 +14,8 @@ from qpsolvers import ProblemError
 from scipy.linalg import lapack
 
 from ._inequalities import Inequalities, lift_curvature, lift_matrix
+from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._sparse_curvature import definite_part
-
-try:
-    from . import _lean
-except ImportError:  # the compiled kernel is not built
-    _lean = None
 
 Matrix = np.ndarray | spa.spmatrix | spa.sparray
 
