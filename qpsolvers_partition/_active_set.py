@@ -456,7 +456,8 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     return polished
 
 
-def _top(S: np.ndarray) -> float:
+def _top(S) -> float:
+    """Largest diagonal entry of S (dense or ``_sparse_schur.SparseGram``), or 1 if none."""
     top = float(S.diagonal().max(initial=0.0))
     return top if top > 0.0 else 1.0
 

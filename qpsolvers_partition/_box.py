@@ -21,6 +21,7 @@ from qpsolvers import ProblemError
 from scipy.linalg import lapack
 
 from ._kkt import DiagonalSchur, cholesky, cholesky_solve
+from ._sparse_schur import SparseDiagonalSchur, sparse_gram_plan
 
 # Block pivots allowed without a decrease in the number of infeasibilities
 # before Murty's single pivot takes over (Judice and Pires use 3 to 10).
@@ -65,7 +66,12 @@ class DiagonalCurvature:
         self.lb = lb
         self.ub = ub
         self.pinned = lb == ub
-        self._schur = DiagonalSchur(A, self.inv_p)
+        # Many sparse rows: a sparse S, when its factorisation is cheaper.
+        plan = sparse_gram_plan(A)
+        if plan is None:
+            self._schur = DiagonalSchur(A, self.inv_p)
+        else:
+            self._schur = SparseDiagonalSchur(plan, self.inv_p)
 
     def quadratic(self, x: np.ndarray) -> float:
         return 0.5 * float(x @ (self.p * x))
@@ -82,7 +88,8 @@ class DiagonalCurvature:
         x = np.where(part.lower, self.lb, np.where(part.upper, self.ub, -c * self.inv_p))
         return BoxPoint(x, part)
 
-    def schur(self, point: BoxPoint) -> np.ndarray:
+    def schur(self, point: BoxPoint):
+        """S of the point's free set: a dense array or a ``_sparse_schur.SparseGram``."""
         return self._schur(point.partition.free)
 
 

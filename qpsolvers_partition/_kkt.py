@@ -9,7 +9,9 @@ eliminating ``x_F``, to the m x m Schur complement
 With a diagonal P this is ``A diag(w) A'`` with ``w_i = 1 / P_ii`` on free
 variables and 0 elsewhere, so the (n + m)^2 KKT matrix is never formed.
 LAPACK is called directly: at muscle sizes (m ~ 30) the Python overhead of the
-convenience wrappers costs more than the factorisation.
+convenience wrappers costs more than the factorisation. With many sparse rows
+S stays sparse instead (``_sparse_schur``); the functions that factor S take
+either form.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ REBUILD_EVERY = 16
 # sum of w_j |a_j|^2, exceeds this multiple of S's largest diagonal entry
 # (so that eps times the mass stays below 1e-10 of S).
 DRIFT_RATIO = 1e6
+# Rows from which a sparse A may keep S sparse (``_sparse_schur``, where the
+# measurement is), and from which no m x m dense array is formed for it.
+SPARSE_MIN_ROWS = 500
 
 
 def weighted_gram(A, w: np.ndarray) -> np.ndarray:
@@ -104,8 +109,14 @@ class ReducedSystem:
         return cholesky_solve(self.factor, g) if g.size else g.copy()
 
 
-def factor_reduced(S: np.ndarray) -> ReducedSystem | None:
-    """Cholesky of S, or None when S is (numerically) singular."""
+def factor_reduced(S) -> ReducedSystem | None:
+    """Cholesky of S, or None when S is (numerically) singular.
+
+    ``S`` is a dense array or a ``_sparse_schur.SparseGram``, which factors
+    itself (sparse L D L', the same singularity test).
+    """
+    if not isinstance(S, np.ndarray):
+        return S.factor()
     if S.shape[0] == 0:
         return ReducedSystem(np.zeros((0, 0)))
     top = S.diagonal().max()
@@ -116,8 +127,13 @@ def factor_reduced(S: np.ndarray) -> ReducedSystem | None:
     return None
 
 
-def factor_shifted(S: np.ndarray, mu: float) -> ReducedSystem:
-    """Cholesky of S + mu I, with mu raised until rounding in S cannot defeat it."""
+def factor_shifted(S, mu: float) -> ReducedSystem:
+    """Cholesky of S + mu I, with mu raised until rounding in S cannot defeat it.
+
+    ``S`` is a dense array or a ``_sparse_schur.SparseGram`` (sparse L D L').
+    """
+    if not isinstance(S, np.ndarray):
+        return S.shifted(mu)
     top = max(float(S.diagonal().max(initial=0.0)), np.finfo(float).tiny)
     mu = max(mu, RANK_TOL * top)
     eye = np.eye(S.shape[0])
@@ -144,6 +160,11 @@ def partition_system(diag, P, q: np.ndarray, A, b: np.ndarray, x: np.ndarray, fr
 
 # Largest augmented system solved densely by least squares when it is singular.
 LSTSQ_MAX = 3000
+# Regularisation of the refined solve (relative to max |K|), its steps, and
+# the residual (relative to the largest term) at which it stops.
+REFINE_EPS = 1e-8
+REFINE_STEPS = 20
+REFINE_TOL = 1e-14
 
 
 def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
@@ -155,8 +176,10 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     vector (diagonal) or a dense matrix. When A_F lacks full row rank (fewer
     free variables than rows at a degenerate vertex) the matrix is singular
     but the system may still be consistent: x_F is then unique and y is not,
-    and a least-squares solution is returned if it solves the system.
-    Returns None otherwise.
+    and a least-squares solution is returned if it solves the system (dense;
+    for a sparse A_F with ``SPARSE_MIN_ROWS`` rows or more, the refined
+    solve from 0, which converges to the same minimum-norm solution in
+    O(nnz(factor)) memory). Returns None otherwise.
     """
     k, m = top.shape[0], bottom.shape[0]
     rhs = np.concatenate([top, bottom])
@@ -176,15 +199,63 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
         else:
             lu, piv, info = lapack.dgetrf(K)
             sol = lapack.dgetrs(lu, piv, rhs)[0] if info == 0 else None
-    if (sol is None or not np.isfinite(sol).all()) and k + m <= LSTSQ_MAX:
-        dense = K.toarray() if sparse else K
-        sol = np.linalg.lstsq(dense, rhs, rcond=None)[0]
-        size = np.abs(dense) @ np.abs(sol) + np.abs(rhs)
-        if (np.abs(dense @ sol - rhs) > 1e-12 * size + np.finfo(float).tiny).any():
-            return None
-    if sol is None or not np.isfinite(sol).all():
+    if sol is not None and np.isfinite(sol).all():
+        return sol[:k], sol[k:]
+    if spa.issparse(A_F) and m >= SPARSE_MIN_ROWS:
+        return refined_solve(H_FF, A_F, top, bottom, np.zeros(k + m))
+    if k + m > LSTSQ_MAX:
+        return None
+    dense = K.toarray() if sparse else K
+    sol = np.linalg.lstsq(dense, rhs, rcond=None)[0]
+    size = np.abs(dense) @ np.abs(sol) + np.abs(rhs)
+    if (np.abs(dense @ sol - rhs) > 1e-12 * size + np.finfo(float).tiny).any():
+        return None
+    if not np.isfinite(sol).all():
         return None
     return sol[:k], sol[k:]
+
+
+def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndarray):
+    """The solution of a singular but consistent KKT system nearest ``start``.
+
+    At a degenerate vertex, or on a face of optimal solutions, the augmented
+    system of the partition is singular: x_F (or y) is not unique, and the
+    least-squares solution can lie far from the iterate, outside the box.
+    Iterative refinement with the quasi-definite [[H + eps I, A'], [A, -eps I]]
+    is the proximal point method on the linear system: it converges to a
+    solution when one exists and leaves the null-space components of
+    ``start`` (the current iterate) where they are. Returns (x_F, y), or None
+    when the residual does not reach rounding level.
+    """
+    k, m = top.shape[0], bottom.shape[0]
+    H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
+    A_F = spa.csc_matrix(A_F)
+    K = spa.bmat([[H, A_F.T], [A_F, spa.csc_matrix((m, m))]], format="csc")
+    absK = abs(K)
+    eps = REFINE_EPS * max(1.0, float(absK.max()))
+    shift = spa.diags(np.concatenate([np.full(k, eps), np.full(m, -eps)]))
+    try:
+        lu = spla.splu(spa.csc_matrix(K + shift))
+    except RuntimeError:
+        return None
+    rhs = np.concatenate([top, bottom])
+    sol, best, best_error = start.copy(), None, np.inf
+    for _ in range(REFINE_STEPS):
+        residual = rhs - K @ sol
+        size = max(1.0, float((absK @ np.abs(sol) + np.abs(rhs)).max(initial=0.0)))
+        error = float(np.abs(residual).max(initial=0.0)) / size
+        # Past REFINE_TOL, refine on to the rounding floor: the duality gap
+        # of the answer sums terms far larger than the residual.
+        if error > 0.5 * best_error and best_error <= REFINE_TOL:
+            break
+        if error < best_error:
+            best, best_error = sol, error
+        sol = sol + lu.solve(residual)
+        if not np.isfinite(sol).all():
+            break
+    if best is None or best_error > REFINE_TOL:
+        return None
+    return best[:k], best[k:]
 
 
 def clip_to_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:

@@ -49,7 +49,14 @@ from scipy.linalg import lapack
 
 from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
 from ._box import Partition
-from ._kkt import clip_to_box, partition_system, solve_augmented, weighted_gram
+from ._kkt import (
+    SPARSE_MIN_ROWS,
+    clip_to_box,
+    partition_system,
+    refined_solve,
+    solve_augmented,
+    weighted_gram,
+)
 from ._residuals import kkt_point
 from ._validation import SINGULAR_TOL, BoxQP
 
@@ -88,11 +95,6 @@ POLISH_BELOW = 1e-6
 NEAR_BOUND = 1e-9
 # Residual of a row, relative to the largest row term, that rounding explains.
 ROW_ROUNDING = 1e-12
-# Regularisation of the refined polish (relative to max |K|), its steps, and
-# the residual (relative to the largest term) at which it stops.
-REFINE_EPS = 1e-8
-REFINE_STEPS = 20
-REFINE_TOL = 1e-14
 # Proximal weight of the multipliers relative to rho.
 DELTA = 1.0
 # Above this many entries the lifted rows of a dense P are built sparse.
@@ -493,7 +495,7 @@ def _polish(
         # Nearest the iterate first: where y is not unique on the partition
         # (degenerate vertex), a least-squares y can flip the signs of z.
         start = np.concatenate([x[free], y[live] if not live.all() else y])
-        solved = _refined_solve(*blocks, start)
+        solved = refined_solve(*blocks, start)
     # Without an iterate, or for a diagonal P (the elimination is cheap), the
     # direct solve; after a failed refinement, its dense least squares would
     # cost far more and could only find a y less trustworthy.
@@ -517,56 +519,14 @@ def _polish(
     return None if x is None else (x, y)
 
 
-def _refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndarray):
-    """The solution of a singular but consistent KKT system nearest ``start``.
-
-    At a degenerate vertex, or on a face of optimal solutions, the augmented
-    system of the partition is singular: x_F (or y) is not unique, and the
-    least-squares solution can lie far from the iterate, outside the box.
-    Iterative refinement with the quasi-definite [[H + eps I, A'], [A, -eps I]]
-    is the proximal point method on the linear system: it converges to a
-    solution when one exists and leaves the null-space components of
-    ``start`` (the current iterate) where they are. Returns (x_F, y), or None
-    when the residual does not reach rounding level.
-    """
-    k, m = top.shape[0], bottom.shape[0]
-    H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
-    A_F = spa.csc_matrix(A_F)
-    K = spa.bmat([[H, A_F.T], [A_F, spa.csc_matrix((m, m))]], format="csc")
-    absK = abs(K)
-    eps = REFINE_EPS * max(1.0, float(absK.max()))
-    shift = spa.diags(np.concatenate([np.full(k, eps), np.full(m, -eps)]))
-    try:
-        lu = spla.splu(spa.csc_matrix(K + shift))
-    except RuntimeError:
-        return None
-    rhs = np.concatenate([top, bottom])
-    sol, best, best_error = start.copy(), None, np.inf
-    for _ in range(REFINE_STEPS):
-        residual = rhs - K @ sol
-        size = max(1.0, float((absK @ np.abs(sol) + np.abs(rhs)).max(initial=0.0)))
-        error = float(np.abs(residual).max(initial=0.0)) / size
-        # Past REFINE_TOL, refine on to the rounding floor: the duality gap
-        # of the answer sums terms far larger than the residual.
-        if error > 0.5 * best_error and best_error <= REFINE_TOL:
-            break
-        if error < best_error:
-            best, best_error = sol, error
-        sol = sol + lu.solve(residual)
-        if not np.isfinite(sol).all():
-            break
-    if best is None or best_error > REFINE_TOL:
-        return None
-    return best[:k], best[k:]
-
-
 def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom: np.ndarray):
     """The augmented system of a diagonal P, with the curved variables eliminated.
 
     Free variables with p_i > 0 (C) are eliminated exactly; those without
     curvature (Z) stay, with y: [[0, A_Z'], [A_Z, -S_C]] [x_Z; y] = [t_Z; r],
-    S_C = A_C diag(1/p_C) A_C'. The system is (|Z| + m) square, dense, and
-    singular unless |Z| <= m, so its cost stays O(nnz(A) + m^3).
+    S_C = A_C diag(1/p_C) A_C'. The system is (|Z| + m) square and singular
+    unless |Z| <= m. It is dense, at a cost of O(nnz(A) + m^3), except for a
+    sparse A with ``SPARSE_MIN_ROWS`` rows or more (SuperLU, O(nnz(factor))).
     """
     flat = p <= SINGULAR_TOL * max(float(np.max(p, initial=0.0)), np.finfo(float).tiny)
     Z, C = np.flatnonzero(free & flat), np.flatnonzero(free & ~flat)
@@ -575,23 +535,41 @@ def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom:
         return None
     A_C = A[:, C]
     inv = 1.0 / p[C]
-    S_C = weighted_gram(A_C, inv)
-    A_Z = A[:, Z].toarray() if spa.issparse(A) else A[:, Z]
-    K = np.block([[np.zeros((Z.size, Z.size)), A_Z.T], [A_Z, -S_C]])
     rhs = np.concatenate([top[Z], bottom - A_C @ (inv * top[C])])
-    if K.size == 0:  # no equality rows and nothing free without curvature
+    if rhs.size == 0:  # no equality rows and nothing free without curvature
         return inv * top[C], np.zeros(0)
-    lu, piv, info = lapack.dgetrf(K)
-    if info != 0:
-        return None
-    sol = lapack.dgetrs(lu, piv, rhs)[0]
-    if not np.isfinite(sol).all():
+    if spa.issparse(A) and m >= SPARSE_MIN_ROWS:
+        sol = _solve_bordered_sparse(A[:, Z], A_C, inv, rhs)
+    else:
+        sol = _solve_bordered_dense(A[:, Z], A_C, inv, rhs)
+    if sol is None or not np.isfinite(sol).all():
         return None
     x_Z, y = sol[: Z.size], sol[Z.size :]
     x_free = np.empty(p.shape[0])
     x_free[Z] = x_Z
     x_free[C] = inv * (top[C] - A_C.T @ y)
     return x_free[free], y
+
+
+def _solve_bordered_dense(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """[[0, A_Z'], [A_Z, -A_C diag(inv) A_C']]^-1 rhs by dense LU, or None if singular."""
+    A_Z = A_Z.toarray() if spa.issparse(A_Z) else A_Z
+    k = A_Z.shape[1]
+    K = np.block([[np.zeros((k, k)), A_Z.T], [A_Z, -weighted_gram(A_C, inv)]])
+    lu, piv, info = lapack.dgetrf(K)
+    return lapack.dgetrs(lu, piv, rhs)[0] if info == 0 else None
+
+
+def _solve_bordered_sparse(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """The same system by SuperLU (partial pivoting: it is indefinite), or None if singular."""
+    A_Z = spa.csc_matrix(A_Z)
+    k = A_Z.shape[1]
+    S_C = spa.csc_matrix(A_C @ spa.diags(inv) @ A_C.T)
+    K = spa.bmat([[spa.csc_matrix((k, k)), A_Z.T], [A_Z, -S_C]], format="csc")
+    try:
+        return spla.splu(K).solve(rhs)
+    except RuntimeError:  # exactly singular
+        return None
 
 
 def _recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:

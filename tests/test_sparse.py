@@ -6,14 +6,16 @@ import numpy as np
 import pytest
 import qpsolvers
 import scipy.sparse as spa
-from problems import kkt_rel, random_problem, solve
+from problems import PEERS, kkt_rel, qpsolvers_kkt_rel, random_problem, solve
 
 from qpsolvers_partition._box import Partition
+from qpsolvers_partition._kkt import factor_reduced, factor_shifted, solve_augmented, weighted_gram
 from qpsolvers_partition._sparse_curvature import (
     SparseCurvature,
     schur_complement,
     symmetric_order,
 )
+from qpsolvers_partition._sparse_schur import sparse_gram, sparse_gram_plan
 from qpsolvers_partition._validation import normalize
 
 
@@ -165,3 +167,139 @@ def test_schur_updates_match_rebuilds():
         np.testing.assert_allclose(S, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
         updated = max(updated, curv._schur.updates)
     assert updated > 0
+
+
+def staircase_problem(
+    seed: int, m: int, per_row: int = 3, flat: float = 0.0, pinned_row: bool = False
+) -> qpsolvers.Problem:
+    """m sparse rows, row i on variables per_row*i ... per_row*i + per_row + 1 (diagonal P).
+
+    Consecutive rows share two variables, so S = A_F P_FF^-1 A_F' is banded:
+    the sparse Schur complement pays. ``flat`` is the fraction of variables
+    without curvature (the proximal loop); ``pinned_row`` pins every
+    variable of row 0 (lb = ub), so that S is singular at every partition.
+    """
+    rng = np.random.default_rng(seed)
+    n = per_row * m + 2
+    rows = np.repeat(np.arange(m), per_row + 2)
+    cols = (per_row * np.arange(m))[:, None] + np.arange(per_row + 2)
+    A = spa.csr_matrix((rng.uniform(0.5, 2.0, rows.size), (rows, cols.ravel())), shape=(m, n))
+    p = rng.uniform(0.1, 10.0, n)
+    p[rng.random(n) < flat] = 0.0
+    lb, ub = np.zeros(n), np.ones(n)
+    x_feas = rng.uniform(0.0, 1.0, n)
+    if pinned_row:
+        row0 = A[0].indices
+        lb[row0] = ub[row0] = x_feas[row0]
+    q = 3.0 * rng.standard_normal(n)
+    return qpsolvers.Problem(spa.diags(p, format="csc"), q, A=A, b=A @ x_feas, lb=lb, ub=ub)
+
+
+def dense_copy(problem: qpsolvers.Problem) -> qpsolvers.Problem:
+    p = problem
+    return qpsolvers.Problem(p.P.toarray(), p.q, A=p.A.toarray(), b=p.b, lb=p.lb, ub=p.ub)
+
+
+def test_sparse_schur_only_for_many_rows():
+    assert sparse_gram_plan(staircase_problem(0, 600).A) is not None
+    # Few rows (muscle problems: m ~ 30) keep the dense S, sparse A or not.
+    assert sparse_gram_plan(staircase_problem(0, 30).A) is None
+    assert sparse_gram_plan(staircase_problem(0, 600).A.toarray()) is None
+    # A dense column makes S dense: no gain in a sparse factorisation.
+    A = spa.random(600, 1800, density=0.005, random_state=0, format="lil")
+    A[:, 0] = 1.0
+    assert sparse_gram_plan(spa.csr_matrix(A)) is None
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(seed=0),
+        dict(seed=1),
+        dict(seed=2, flat=0.2),  # proximal loop on the working form
+        dict(seed=3, pinned_row=True),  # S singular at every partition
+    ],
+)
+def test_sparse_schur_matches_dense_schur(kwargs):
+    problem = staircase_problem(m=600, **kwargs)
+    sparse, dense = solve(problem), solve(dense_copy(problem))
+    assert sparse.found and dense.found, (sparse.extras, dense.extras)
+    scale = max(1.0, float(np.abs(dense.x).max()))
+    np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-10 * scale)
+    assert kkt_rel(sparse) <= 1e-9
+    if kwargs.get("pinned_row"):
+        assert "singular_schur" in sparse.extras["safeguards"]
+
+
+def test_sparse_schur_with_pinned_row_matches_peer():
+    problem = staircase_problem(4, 600, pinned_row=True)
+    sol = solve(problem)
+    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
+    assert sol.found and peer.found
+    objective = 0.5 * sol.x @ (problem.P @ sol.x) + problem.q @ sol.x
+    peer_objective = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+    assert abs(objective - peer_objective) <= 1e-8 * max(1.0, abs(peer_objective))
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+
+
+def gram_of(A: spa.csr_matrix, w: np.ndarray) -> np.ndarray:
+    return (A.toarray() * w) @ A.toarray().T
+
+
+def test_sparse_gram_factor_matches_dense():
+    A = staircase_problem(5, 600).A
+    rng = np.random.default_rng(5)
+    w = rng.uniform(0.1, 1.0, A.shape[1]) * (rng.random(A.shape[1]) < 0.8)
+    plan = sparse_gram_plan(A)
+    S = sparse_gram(plan, w)
+    dense = gram_of(A, w)
+    g = rng.standard_normal(A.shape[0])
+    reduced = factor_reduced(S)
+    if factor_reduced(dense) is None:
+        assert reduced is None
+    else:
+        np.testing.assert_allclose(reduced.newton_step(g), np.linalg.solve(dense, g), rtol=1e-10)
+    shifted = factor_shifted(S, 1e-3)
+    step = np.linalg.solve(dense + shifted.shift * np.eye(A.shape[0]), g)
+    np.testing.assert_allclose(shifted.newton_step(g), step, rtol=1e-10)
+    assert shifted.singular
+
+
+def test_sparse_gram_detects_lost_rank():
+    A = staircase_problem(6, 600).A
+    w = np.ones(A.shape[1])
+    w[A[7].indices] = 0.0  # every variable of row 7 fixed: S has a zero row
+    assert factor_reduced(sparse_gram(sparse_gram_plan(A), w)) is None
+    # Two proportional rows on the same free variables: S singular, not zero.
+    B = spa.vstack([A, 2.0 * A[10]]).tocsr()
+    assert factor_reduced(sparse_gram(sparse_gram_plan(B), np.ones(A.shape[1]))) is None
+    assert factor_reduced(weighted_gram(B, np.ones(A.shape[1]))) is None
+
+
+def test_sparse_augmented_system_without_full_rank():
+    # Fewer free variables than rows (a degenerate vertex): singular but
+    # consistent, solved without a dense least squares for a sparse A.
+    A = staircase_problem(7, 600).A
+    rng = np.random.default_rng(7)
+    A_F = spa.csr_matrix(A[:, np.sort(rng.choice(A.shape[1], 550, replace=False))])
+    h = rng.uniform(0.1, 10.0, 550)
+    x = rng.standard_normal(550)
+    solved = solve_augmented(h, A_F, h * x, A_F @ x)
+    assert solved is not None
+    x_F, y = solved
+    np.testing.assert_allclose(x_F, x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(A_F.T @ y, 0.0, rtol=0, atol=1e-12)
+
+
+def test_large_sparse_schur_in_bounded_memory():
+    # A dense S of these 5000 rows alone would take 200 MB.
+    m = 5000
+    problem = staircase_problem(8, m, per_row=10)
+    assert problem.A.shape[1] > 50_000
+    tracemalloc.start()
+    sol = solve(problem)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert sol.found, sol.extras
+    assert kkt_rel(sol) <= 1e-9
+    assert peak <= 0.1 * 8 * m * m, peak

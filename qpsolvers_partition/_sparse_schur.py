@@ -1,0 +1,196 @@
+"""A sparse Schur complement S = A diag(w) A' for many sparse equality rows.
+
+With a diagonal P the Newton step of the dual solves S dy = g with
+S = A_F diag(1 / p_F) A_F'. For a sparse A with many rows a dense S costs
+m^2 memory and m^3 / 3 flops per factorisation, while S itself is often as
+sparse as A (grids, staircases, control problems). There S stays CSC and is
+factored by SuperLU in symmetric mode: diagonal pivots only
+(``diag_pivot_thresh=0``), which a positive definite matrix never needs to
+avoid, so the LU factor is L D L' and the pivots are D. A pivot at or below
+``RANK_TOL`` times the largest diagonal entry of S, a non-positive one, an
+off-diagonal pivot or an exactly zero column (a row whose variables are all
+fixed) all mean that A_F has lost rank, as the Cholesky test of the dense path.
+
+The fill-reducing order is computed once, by minimum degree on the pattern of
+A A' (every variable free): S of any free set has a pattern inside it, so
+eliminating in that order fills at most what the full pattern fills. The same
+symbolic factor estimates the flops of a sparse factorisation, which decides
+whether the sparse S pays at all (:func:`sparse_gram_plan`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as spa
+import scipy.sparse.linalg as spla
+
+from ._kkt import RANK_TOL, SPARSE_MIN_ROWS
+
+# The switch from the dense S, measured on this machine (one BLAS thread; a
+# whole step: build S, factor, solve, 80% of the variables free):
+#   rows of a staircase (S banded), m =  100:  dense  0.6 ms, sparse 1.2 ms
+#                                    m =  300:  dense  2.6 ms, sparse 1.4 ms
+#                                    m =  500:  dense 15.6 ms, sparse 1.6 ms
+#   QBANDM   m =  305: dense  1.1 ms, sparse 0.8 ms
+#   AUG3D    m = 1000: dense 55 ms,   sparse 9 ms
+#   CONT-050 m = 2401: dense 470 ms,  sparse 24 ms (factorisation alone)
+# The plan (the ordering below, about one factorisation: 2-9 ms at m ~ 500)
+# is paid again by every subproblem of the proximal loop, so the sparse S is
+# used from 500 rows (``_kkt.SPARSE_MIN_ROWS``), where it gains 10x, rather
+# than from the break-even near 200. Muscle problems (m ~ 30) never take this
+# path, whatever the format of A.
+#
+# Time per flop of SuperLU's factorisation (sum_j |L_j|^2 flops) relative to
+# LAPACK's dpotrf (m^3 / 3), measured on random patterns (no good ordering,
+# L nearly full) with m = 500, 1000, 2000: 8 to 14, so 10. Sparser factors
+# cost more per flop (26 to 150: per-column overhead), but there the sparse
+# factorisation wins by far anyway. Random patterns with 2 to 6 nonzeros per
+# column of A thereby stay dense (sparse 7-1650 ms against dense 3-235 ms).
+SPARSE_FLOP_COST = 10.0
+
+# Diagonal pivots (L D L'). relax=1, no relaxed supernodes, measured faster:
+# 16 ms instead of 26 ms per factorisation of CONT-050's S, 31 instead of 48
+# on AUG2DC's, 9 instead of 13 on DTOC3's.
+SYMMETRIC = dict(diag_pivot_thresh=0.0, relax=1, options={"SymmetricMode": True})
+
+
+@dataclass
+class SparseGramPlan:
+    """The rows of A in the fill-reducing elimination order of A A'."""
+
+    #: ``order[i]`` is the row of A eliminated i-th.
+    order: np.ndarray
+    #: A with its rows in that order, CSC (free columns are sliced out).
+    A: spa.csc_matrix
+
+
+def sparse_gram_plan(A) -> SparseGramPlan | None:
+    """The plan of a sparse S when it is cheaper than a dense one, else None.
+
+    Sparse when A is scipy.sparse with at least ``SPARSE_MIN_ROWS`` rows and
+    the estimated sparse factorisation, ``SPARSE_FLOP_COST`` times
+    sum_j |L_j|^2 flops (column counts of the symbolic factor of A A'), costs
+    less than the dense Cholesky's m^3 / 3.
+    """
+    if not spa.issparse(A) or A.shape[0] < SPARSE_MIN_ROWS:
+        return None
+    A = spa.csc_matrix(A)
+    m = A.shape[0]
+    # A dense column makes A A' dense: the product alone would cost m^2.
+    if float(np.sum(np.diff(A.indptr).astype(float) ** 2)) > m * m:
+        return None
+    pattern = abs(A) @ abs(A).T
+    pattern = spa.csc_matrix(pattern, dtype=float)
+    pattern.data[:] = 1.0
+    # A dominant diagonal: the symbolic factorisation pivots on it.
+    pattern = spa.csc_matrix(pattern + m * spa.eye(m))
+    lu = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", **SYMMETRIC)
+    counts = np.diff(spa.csc_matrix(lu.L).indptr).astype(float)
+    if SPARSE_FLOP_COST * float(counts @ counts) >= m**3 / 3.0:
+        return None
+    order = np.empty(m, dtype=int)
+    order[lu.perm_c] = np.arange(m)
+    return SparseGramPlan(order, spa.csc_matrix(A[order]))
+
+
+@dataclass
+class SparseGram:
+    """S = A diag(w) A' as CSC, rows and columns in the plan's order."""
+
+    matrix: spa.csc_matrix
+    order: np.ndarray
+
+    @property
+    def shape(self) -> tuple:
+        return self.matrix.shape
+
+    def diagonal(self) -> np.ndarray:
+        return self.matrix.diagonal()
+
+    def factor(self) -> SparseReducedSystem | None:
+        """L D L' of S, or None when S is (numerically) singular."""
+        diagonal = self.diagonal()
+        # A zero diagonal entry is a row without free variables: singular
+        # without a factorisation.
+        if diagonal.min() <= 0.0:
+            return None
+        top = float(diagonal.max())
+        lu = ldl(self.matrix, RANK_TOL * top)
+        return None if lu is None else SparseReducedSystem(lu, self.order)
+
+    def shifted(self, mu: float) -> SparseReducedSystem:
+        """L D L' of S + mu I, with mu raised until rounding in S cannot defeat it."""
+        top = max(float(self.diagonal().max(initial=0.0)), np.finfo(float).tiny)
+        mu = max(mu, RANK_TOL * top)
+        eye = spa.eye(self.shape[0], format="csc")
+        while True:
+            lu = ldl(spa.csc_matrix(self.matrix + mu * eye), 0.0)
+            if lu is not None:
+                return SparseReducedSystem(lu, self.order, mu)
+            mu *= 10.0
+
+
+def sparse_gram(plan: SparseGramPlan, w: np.ndarray) -> SparseGram:
+    """A diag(w) A' over the columns with w > 0, in the plan's order."""
+    keep = np.flatnonzero(w > 0.0)
+    A_F = plan.A[:, keep]
+    S = spa.csc_matrix(A_F @ spa.diags(w[keep]) @ A_F.T)
+    return SparseGram(S, plan.order)
+
+
+def ldl(S: spa.csc_matrix, floor: float) -> spla.SuperLU | None:
+    """SuperLU factor of S with diagonal pivots, all above ``floor``, or None.
+
+    SuperLU takes an off-diagonal pivot only where the diagonal one is exactly
+    zero, and stops at an exactly zero column: both mean S is not definite.
+    """
+    try:
+        lu = spla.splu(S, permc_spec="NATURAL", **SYMMETRIC)
+    except RuntimeError:  # an exactly zero pivot column
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return None
+    pivots = lu.U.diagonal()
+    return lu if pivots.min(initial=np.inf) > floor else None
+
+
+@dataclass
+class SparseReducedSystem:
+    """L D L' of S, or of S + shift I, rows in ``order`` (as ``_kkt.ReducedSystem``)."""
+
+    lu: spla.SuperLU
+    order: np.ndarray
+    shift: float = 0.0
+
+    @property
+    def singular(self) -> bool:
+        return self.shift > 0.0
+
+    def newton_step(self, g: np.ndarray) -> np.ndarray:
+        """S^-1 g (or (S + shift I)^-1 g)."""
+        out = np.empty_like(g)
+        out[self.order] = self.lu.solve(g[self.order])
+        return out
+
+
+class SparseDiagonalSchur:
+    """S = A diag(free / p) A' (sparse), rebuilt when the free set changes.
+
+    The counterpart of ``_kkt.DiagonalSchur`` on a :class:`SparseGramPlan`:
+    no rank updates, since a sparse rebuild costs O(sum of squared column
+    counts of A_F), far less than the factorisation that follows it.
+    """
+
+    def __init__(self, plan: SparseGramPlan, inv_p: np.ndarray):
+        self.plan = plan
+        self.inv_p = inv_p
+        self.free: np.ndarray | None = None
+        self.S: SparseGram | None = None
+
+    def __call__(self, free: np.ndarray) -> SparseGram:
+        if self.free is None or not np.array_equal(free, self.free):
+            self.S = sparse_gram(self.plan, np.where(free, self.inv_p, 0.0))
+            self.free = free
+        return self.S
