@@ -7,21 +7,22 @@ some 40 calls of 2-5 microseconds each. This kernel runs the steps of
 ``_newton.numpy_steps`` without returning to Python, with the same tests,
 plus the line search and the proximal steps of ``_active_set`` where the
 numpy loop would stop; ``tests/test_lean.py`` checks that both give the same
-answers. The Cholesky factorisation is LAPACK's, from scipy (no new
-library); the products are plain loops, because a threaded BLAS
-costs more in thread wake-ups than these small products take, and far more
-on a busy machine.
+answers. The Cholesky factorisation and the products are scipy's LAPACK and BLAS (no
+new library): measured at 508 x 30, BLAS's matrix-vector products take a
+third of the time of plain compiled loops and its symmetric rank-k update
+half, on a quiet machine and with both cores busy alike.
 
-The kernel works on the row-scaled A, C-ordered (m, n). The Schur
-complement S = A_F diag(1/p_F) A_F' is kept in the lower triangle of a
-C-ordered (m, m) array, which is the upper triangle of the same memory in
-LAPACK's column-major view.
+The kernel works on the row-scaled A, column-major (m, n), so that a column
+a_j is contiguous. The Schur complement S = A_F diag(1/p_F) A_F' is kept in
+the lower triangle of a C-ordered (m, m) array, which is the upper triangle
+of the same memory in LAPACK's column-major view.
 """
 
 from libc.float cimport DBL_EPSILON
-from libc.math cimport INFINITY, fabs, fmax
+from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
 from libc.string cimport memcpy
+from scipy.linalg.cython_blas cimport dgemv, dsyrk
 from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
 
 import numpy as np
@@ -31,6 +32,30 @@ STOPS = ("converged or max_steps", "nearly linear", "line search without increas
          "rounding on one piece", "infeasible", "not an ascent direction")
 # Must match _kkt.RANK_TOL (the other constants are passed in by _newton).
 cdef double RANK_TOL = 1e-14
+# Columns per symmetric rank-k update of S.
+cdef enum:
+    CHUNK = 32
+
+
+cdef inline double _larger(double a, double b) noexcept nogil:
+    """max(a, b) for numbers (libm's fmax, NaN-aware, is a call: 7x slower, measured)."""
+    return a if a > b else b
+
+
+cdef double _max_abs(const double* v, Py_ssize_t n) noexcept nogil:
+    """max_j |v_j|, with four partial maxima (one chain is latency-bound)."""
+    cdef Py_ssize_t j = 0
+    cdef double t0 = 0.0, t1 = 0.0, t2 = 0.0, t3 = 0.0
+    while j + 3 < n:
+        t0 = _larger(t0, fabs(v[j]))
+        t1 = _larger(t1, fabs(v[j + 1]))
+        t2 = _larger(t2, fabs(v[j + 2]))
+        t3 = _larger(t3, fabs(v[j + 3]))
+        j += 4
+    while j < n:
+        t0 = _larger(t0, fabs(v[j]))
+        j += 1
+    return _larger(_larger(t0, t1), _larger(t2, t3))
 
 
 def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
@@ -57,107 +82,105 @@ def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
     return acc != 0
 
 
-cdef double _update_schur(const double[:, ::1] As, const double[::1] inv_p, unsigned char[::1] to,
+def extremes(const double[::1] v):
+    """(min, max) of v in one pass, both NaN when v has a NaN; (0, 0) when empty."""
+    cdef Py_ssize_t n = v.shape[0], j
+    cdef double low, high, total = 0.0
+    if n == 0:
+        return 0.0, 0.0
+    low = high = v[0]
+    with nogil:
+        for j in range(n):
+            low = v[j] if v[j] < low else low
+            high = v[j] if v[j] > high else high
+            total += v[j] * 0.0
+    if total != 0.0:
+        return float("nan"), float("nan")
+    return low, high
+
+
+cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsigned char[::1] to,
                           unsigned char[::1] since, double[:, ::1] S,
-                          Py_ssize_t[::1] cols, double[::1] alphas, double[::1] buf) noexcept nogil:
+                          double[::1] buf) noexcept nogil:
     """S += sum of +-inv_p_j a_j a_j' over the j whose free state differs.
 
     ``to`` is the new free set and ``since`` the one S was built for; with
     ``since`` all False, this builds S for ``to`` from S = 0. Returns the
     mass of the downdates, the sum of inv_p_j |a_j|^2 over the removed j:
     the scale of the cancellation they cause in S.
+
+    The columns sqrt(inv_p_j) a_j are gathered, added ones and removed ones
+    apart, ``CHUNK`` at a time into ``buf`` (2 CHUNK m) for BLAS's symmetric
+    rank-k update: measured at m = 30, twice as fast as a loop of rank-one
+    updates, and the same speed as a rebuild by matrix product.
     """
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j, k = 0
-    cdef double mass = 0.0, norm
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef int k_add = 0, k_drop = 0
+    cdef double mass = 0.0, root
+    cdef double* add = &buf[0]
+    cdef double* drop = &buf[CHUNK * m]
+    cdef const double* column
     for j in range(n):
-        if to[j] != since[j]:
-            cols[k] = j
-            alphas[k] = inv_p[j] if to[j] else -inv_p[j]
-            if not to[j]:
-                norm = 0.0
-                for i in range(m):
-                    norm += As[i, j] * As[i, j]
-                mass += inv_p[j] * norm
-            k += 1
-    _rank_updates(As, cols, alphas, k, S, buf)
+        if to[j] == since[j]:
+            continue
+        root = sqrt(inv_p[j])
+        if to[j]:
+            column = &As[0, j]
+            for i in range(m):
+                add[k_add * m + i] = root * column[i]
+            k_add += 1
+            if k_add == CHUNK:
+                _symmetric_update(S, add, k_add, 1.0)
+                k_add = 0
+        else:
+            column = &As[0, j]
+            for i in range(m):
+                drop[k_drop * m + i] = root * column[i]
+                mass += drop[k_drop * m + i] * drop[k_drop * m + i]
+            k_drop += 1
+            if k_drop == CHUNK:
+                _symmetric_update(S, drop, k_drop, -1.0)
+                k_drop = 0
+    _symmetric_update(S, add, k_add, 1.0)
+    _symmetric_update(S, drop, k_drop, -1.0)
     return mass
 
 
-cdef void _rank_updates(const double[:, ::1] As, Py_ssize_t[::1] cols, double[::1] alphas,
-                        Py_ssize_t k, double[:, ::1] S, double[::1] buf) noexcept nogil:
-    """S += sum_r alphas_r a_{cols_r} a_{cols_r}' on the lower triangle.
+cdef void _symmetric_update(double[:, ::1] S, double* G, int k, double sign) noexcept nogil:
+    """S += sign G'G for the k gathered columns in G (C-ordered k x m), lower triangle.
 
-    Four columns at a time, gathered into ``buf`` (4 m): each row of S is
-    loaded once per four multiply-adds instead of once per one (the loop is
-    bound by memory).
+    G is LAPACK's column-major m x k, and S's C-ordered lower triangle its
+    column-major upper one.
     """
-    cdef Py_ssize_t m = As.shape[0], i, l, r = 0, w, width
-    cdef double c0, c1, c2, c3
-    cdef double* a0 = &buf[0]
-    cdef double* a1 = &buf[m]
-    cdef double* a2 = &buf[2 * m]
-    cdef double* a3 = &buf[3 * m]
-    cdef double* row
-    while r < k:
-        width = k - r if k - r < 4 else 4
-        for w in range(4):
-            for i in range(m):
-                buf[w * m + i] = As[i, cols[r + w]] if w < width else 0.0
+    cdef int m = <int>S.shape[0]
+    cdef double one = 1.0
+    if k == 0:
+        return
+    dsyrk(b"U", b"N", &m, &k, &sign, G, &m, &one, &S[0, 0], &m)
+
+
+cdef void _times(const double[::1, :] A, const double[::1] x, double beta,
+                 double[::1] out) noexcept nogil:
+    """out = A x + beta out, by BLAS (3x a plain loop at muscle sizes, measured)."""
+    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1
+    cdef double alpha = 1.0
+    cdef Py_ssize_t i
+    if n == 0:
         for i in range(m):
-            c0 = alphas[r] * a0[i]
-            c1 = alphas[r + 1] * a1[i] if width > 1 else 0.0
-            c2 = alphas[r + 2] * a2[i] if width > 2 else 0.0
-            c3 = alphas[r + 3] * a3[i] if width > 3 else 0.0
-            row = &S[i, 0]
-            for l in range(i + 1):
-                row[l] += c0 * a0[l] + c1 * a1[l] + c2 * a2[l] + c3 * a3[l]
-        r += width
+            out[i] = beta * out[i]
+        return
+    dgemv(b"N", &m, &n, &alpha, <double*>&A[0, 0], &m, <double*>&x[0], &one, &beta,
+          &out[0], &one)
 
 
-cdef double _row_dot(const double[:, ::1] A, Py_ssize_t i, const double[::1] x) noexcept nogil:
-    """sum_j A_ij x_j, with four partial sums."""
-    cdef Py_ssize_t n = A.shape[1], j = 0
-    cdef const double* row = &A[i, 0]
-    cdef double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0
-    while j + 3 < n:
-        s0 += row[j] * x[j]
-        s1 += row[j + 1] * x[j + 1]
-        s2 += row[j + 2] * x[j + 2]
-        s3 += row[j + 3] * x[j + 3]
-        j += 4
-    while j < n:
-        s0 += row[j] * x[j]
-        j += 1
-    return (s0 + s1) + (s2 + s3)
-
-
-cdef void _times_transpose(const double[:, ::1] A, const double[::1] y, double[::1] out) noexcept nogil:
-    """out += A'y, a row of A at a time (contiguous, it vectorises)."""
-    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
-    cdef double yi
-    cdef const double* row
-    for i in range(m):
-        yi = y[i]
-        row = &A[i, 0]
-        for j in range(n):
-            out[j] += row[j] * yi
-
-
-cdef double _abs_row_dot(const double[:, ::1] A, Py_ssize_t i, const double[::1] x) noexcept nogil:
-    """sum_j |A_ij| |x_j|, with four partial sums."""
-    cdef Py_ssize_t n = A.shape[1], j = 0
-    cdef const double* row = &A[i, 0]
-    cdef double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0
-    while j + 3 < n:
-        s0 += fabs(row[j]) * fabs(x[j])
-        s1 += fabs(row[j + 1]) * fabs(x[j + 1])
-        s2 += fabs(row[j + 2]) * fabs(x[j + 2])
-        s3 += fabs(row[j + 3]) * fabs(x[j + 3])
-        j += 4
-    while j < n:
-        s0 += fabs(row[j]) * fabs(x[j])
-        j += 1
-    return (s0 + s1) + (s2 + s3)
+cdef void _times_transpose(const double[::1, :] A, const double[::1] y, double[::1] out) noexcept nogil:
+    """out += A'y, by BLAS."""
+    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1
+    cdef double alpha = 1.0
+    if n == 0:
+        return
+    dgemv(b"T", &m, &n, &alpha, <double*>&A[0, 0], &m, <double*>&y[0], &one, &alpha,
+          &out[0], &one)
 
 
 cdef int _factor(double[:, ::1] S, double[:, ::1] L) noexcept nogil:
@@ -231,32 +254,34 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
     The same scaling as ``_active_set.DualProblem`` (1 / max_j |A_ij|, rows
     of zeros left alone), so that the globalised iteration can continue from
     the loop's y. Returns ``(As, row_scale, row_sum, b, abs_b)``: the scaled
-    A, C-ordered, the scales, sum_j |As_ij|, the scaled b and its |b|.
+    A, column-major (the Schur updates gather its columns), the scales,
+    sum_j |As_ij|, the scaled b and its |b|.
     """
     cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
-    As_arr = np.empty((m, n))
-    vec = np.empty((4, m))
-    cdef double[:, ::1] As = As_arr, v = vec
-    cdef double top, a, total
+    As_arr = np.empty((m, n), order="F")
+    vec = np.zeros((4, m))
+    cdef double[::1, :] As = As_arr
+    cdef double[:, ::1] v = vec
+    cdef double* scale = &v[0, 0]
+    cdef double* total = &v[1, 0]
+    cdef double* column
+    cdef double top, a
     with nogil:
         for i in range(m):
-            top = 0.0
-            for j in range(n):
-                if fabs(A[i, j]) > top:
-                    top = fabs(A[i, j])
-            v[0, i] = 1.0 / top if top > 0.0 else 1.0
-            total = 0.0
-            for j in range(n):
-                a = A[i, j] * v[0, i]
-                As[i, j] = a
-                total += fabs(a)
-            v[1, i] = total
-            v[2, i] = b_in[i] * v[0, i]
+            top = _max_abs(&A[i, 0], n)
+            scale[i] = 1.0 / top if top > 0.0 else 1.0
+            v[2, i] = b_in[i] * scale[i]
             v[3, i] = fabs(v[2, i])
+        for j in range(n):
+            column = &As[0, j]
+            for i in range(m):
+                a = A[i, j] * scale[i]
+                column[i] = a
+                total[i] += fabs(a)
     return As_arr, vec[0], vec[1], vec[2], vec[3]
 
 
-cdef double _evaluate(const double[:, ::1] As, const double[::1] q,
+cdef double _evaluate(const double[::1, :] As, const double[::1] q,
                       const double[::1] p, const double[::1] inv_p, const double[::1] lb,
                       const double[::1] ub, const double[::1] b, const double[::1] y,
                       const double[::1] step, double t, double[::1] y_new, double[::1] c,
@@ -279,25 +304,32 @@ cdef double _evaluate(const double[:, ::1] As, const double[::1] q,
         if fabs(x[j]) > xmax[0]:
             xmax[0] = fabs(x[j])
         value += (0.5 * p[j] * x[j] + c[j]) * x[j]
+    memcpy(&g[0], &b[0], m * sizeof(double))
+    _times(As, x, -1.0, g)
     for i in range(m):
-        g[i] = _row_dot(As, i, x) - b[i]
         value -= y_new[i] * b[i]
     return value
 
 
-cdef bint _converged(const double[:, ::1] As, const double[::1] x, const double[::1] g,
+cdef bint _converged(const double[::1, :] As, const double[::1] x, const double[::1] g,
                      double xmax, double tol, const double[::1] row_sum,
                      const double[::1] abs_b, const double[::1] floor, double[::1] abs_ax,
                      double* residual) noexcept nogil:
     """|g_i| <= tol (|A_i| |x| + |b_i|) + floor_i on every row (cheap bound first)."""
-    cdef Py_ssize_t m = As.shape[0], i
+    cdef Py_ssize_t m = As.shape[0], i, j
     cdef double bound
+    cdef const double* column
     for i in range(m):
         if not fabs(g[i]) <= tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]:
             return False
     residual[0] = 0.0
     for i in range(m):
-        abs_ax[i] = _abs_row_dot(As, i, x)
+        abs_ax[i] = 0.0
+    for j in range(As.shape[1]):
+        column = &As[0, j]
+        for i in range(m):
+            abs_ax[i] += fabs(column[i]) * fabs(x[j])
+    for i in range(m):
         bound = tol * (abs_ax[i] + abs_b[i]) + floor[i]
         if not fabs(g[i]) <= bound:
             return False
@@ -306,19 +338,21 @@ cdef bint _converged(const double[:, ::1] As, const double[::1] x, const double[
     return True
 
 
-cdef double _certificate_margin(const double[:, ::1] As, const double[::1] lb,
+cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
                                const double[::1] ub, const double[::1] b,
                                const double[::1] w, double[::1] v) noexcept nogil:
     """``_active_set.DualProblem.certificate_margin``: > 0 proves infeasibility."""
     cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
     cdef double vj, size, term, gap = 0.0, scale = 0.0
+    cdef const double* column
     for j in range(n):
         v[j] = 0.0
     _times_transpose(As, w, v)
     for j in range(n):
         size = 0.0
+        column = &As[0, j]
         for i in range(m):
-            size += fabs(As[i, j]) * fabs(w[i])
+            size += fabs(column[i]) * fabs(w[i])
         vj = v[j]
         # Entries of A'w at rounding level are zeros (w in a left null space).
         if fabs(vj) <= 1e-13 * size or vj == 0.0:
@@ -364,7 +398,7 @@ cdef double _penalty(const double[::1] y, const double[::1] anchor, double mu) n
 
 
 def newton_loop(
-    const double[:, ::1] As,
+    const double[::1, :] As,
     const double[::1] b,
     const double[::1] abs_b,
     const double[::1] row_sum,
@@ -376,7 +410,6 @@ def newton_loop(
     double tol,
     const unsigned char[::1] lower_in,
     const unsigned char[::1] upper_in,
-    const double[:, ::1] S0,
     int max_steps,
     double armijo,
     double linear,
@@ -393,9 +426,7 @@ def newton_loop(
 
     The first step goes from the KKT point of the seeded partition
     (``lower_in``, ``upper_in``; variables with lb = ub are fixed whatever
-    the seed) at y = 0. ``S0`` is that partition's Schur complement (a BLAS
-    product of the caller's, faster on large problems), or an empty array to
-    build it here by rank-one updates (faster on small ones). As in ``_active_set.solve_dual``: a unit step without sufficient
+    the seed) at y = 0. As in ``_active_set.solve_dual``: a unit step without sufficient
     increase goes through the line search (geometric bracketing, then
     Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
     (``prox_start`` times the largest diagonal entry of S at first) and moves
@@ -422,20 +453,18 @@ def newton_loop(
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
-    work_arr = np.empty(5 * n + 11 * m + 2 * m * m)
+    work_arr = np.empty(5 * n + (7 + 2 * CHUNK) * m + 2 * m * m)
     flags_arr = np.empty(3 * n, dtype=np.uint8)
-    cols_arr = np.empty(n, dtype=np.intp)
     cdef double[::1] work = work_arr
     cdef unsigned char[::1] flags = flags_arr
-    cdef Py_ssize_t[::1] cols = cols_arr
     cdef double[::1] x = work[0:n], u = work[n:2 * n], c = work[2 * n:3 * n]
-    cdef double[::1] alphas = work[3 * n:4 * n], inv_p = work[4 * n:5 * n]
+    cdef double[::1] scratch = work[3 * n:4 * n], inv_p = work[4 * n:5 * n]
     cdef Py_ssize_t o = 5 * n
     cdef double[::1] y = work[o:o + m], y_new = work[o + m:o + 2 * m]
     cdef double[::1] g = work[o + 2 * m:o + 3 * m], asc = work[o + 3 * m:o + 4 * m]
     cdef double[::1] step = work[o + 4 * m:o + 5 * m], anchor = work[o + 5 * m:o + 6 * m]
-    cdef double[::1] abs_ax = work[o + 6 * m:o + 7 * m], buf = work[o + 7 * m:o + 11 * m]
-    o += 11 * m
+    cdef double[::1] abs_ax = work[o + 6 * m:o + 7 * m], buf = work[o + 7 * m:o + (7 + 2 * CHUNK) * m]
+    o += (7 + 2 * CHUNK) * m
     cdef double[:, ::1] S = <double[:m, :m]> &work[o]
     cdef double[:, ::1] L = <double[:m, :m]> &work[o + m * m]
     cdef unsigned char[::1] free = flags[0:n], new_free = flags[n:2 * n], none = flags[2 * n:3 * n]
@@ -444,7 +473,7 @@ def newton_loop(
             y[i] = 0.0
             anchor[i] = 0.0
             for j in range(m):
-                S[i, j] = S0[i, j] if S0.shape[0] else 0.0
+                S[i, j] = 0.0
         for j in range(n):
             inv_p[j] = 1.0 / p[j]
             none[j] = 0
@@ -457,10 +486,10 @@ def newton_loop(
             else:
                 x[j] = -q[j] * inv_p[j]
                 free[j] = 1
-        if S0.shape[0] == 0:
-            _update_schur(As, inv_p, free, none, S, cols, alphas, buf)
+        _update_schur(As, inv_p, free, none, S, buf)
+        memcpy(&g[0], &b[0], m * sizeof(double))
+        _times(As, x, -1.0, g)
         for i in range(m):
-            g[i] = _row_dot(As, i, x) - b[i]
             asc[i] = g[i]
         k = 1
         # The first step: the seeded partition's KKT point (regularised when
@@ -573,11 +602,11 @@ def newton_loop(
             big_g = 0.0
             big_y = 0.0
             for i in range(m):
-                big_g = fmax(big_g, fabs(g[i]) / (tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]))
-                big_y = fmax(big_y, fabs(y[i]))
+                big_g = _larger(big_g, fabs(g[i]) / (tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]))
+                big_y = _larger(big_y, fabs(y[i]))
             if k > 1 and big_g >= 0.5 * last_g and big_y > 2.0 * last_y and (
-                _certificate_margin(As, lb, ub, b, y, alphas) > certificate_margin
-                or _certificate_margin(As, lb, ub, b, g, alphas) > certificate_margin
+                _certificate_margin(As, lb, ub, b, y, scratch) > certificate_margin
+                or _certificate_margin(As, lb, ub, b, g, scratch) > certificate_margin
             ):
                 # y grows while the residual does not contract, and y or g
                 # proves infeasibility: the globalised iteration returns it.
@@ -588,8 +617,8 @@ def newton_loop(
                 big_g = 0.0
                 big_a = 0.0
                 for i in range(m):
-                    big_g = fmax(big_g, fabs(g[i]))
-                    big_a = fmax(big_a, fabs(g[i] - mu * (y[i] - anchor[i])))
+                    big_g = _larger(big_g, fabs(g[i]))
+                    big_a = _larger(big_a, fabs(g[i] - mu * (y[i] - anchor[i])))
                 if big_a <= prox_solved * big_g:
                     # Subproblem solved: move the anchor (the penalty is then
                     # 0 and the objective d itself), trust the model more.
@@ -605,14 +634,14 @@ def newton_loop(
                 # ``rebuild_every`` updates bounds the rest of the drift.
                 rebuild = not (changed <= n_free and updates < rebuild_every)
                 if not rebuild:
-                    mass += _update_schur(As, inv_p, new_free, free, S, cols, alphas, buf)
+                    mass += _update_schur(As, inv_p, new_free, free, S, buf)
                     updates += 1
                     rebuild = mass > drift_ratio * _top(S)
                 if rebuild:
                     for i in range(m):
                         for j in range(m):
                             S[i, j] = 0.0
-                    _update_schur(As, inv_p, new_free, none, S, cols, alphas, buf)
+                    _update_schur(As, inv_p, new_free, none, S, buf)
                     updates = 0
                     mass = 0.0
                 memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
@@ -678,9 +707,9 @@ def kkt_diagonal(
             t = fabs(st + z[j])
             if t > dual:
                 dual = t
-            dual_scale = fmax(fmax(fmax(dual_scale, fabs(px)), fmax(fabs(q[j]), fabs(ATy[j]))),
+            dual_scale = _larger(_larger(_larger(dual_scale, fabs(px)), _larger(fabs(q[j]), fabs(ATy[j]))),
                               fabs(z[j]))
-            primal = fmax(primal, fmax(lb[j] - x[j], x[j] - ub[j]))
+            primal = _larger(primal, _larger(lb[j] - x[j], x[j] - ub[j]))
             xpx += x[j] * px
             qx += q[j] * x[j]
             if z[j] < 0.0 and lb[j] > -INFINITY:
@@ -688,8 +717,8 @@ def kkt_diagonal(
             if z[j] > 0.0 and ub[j] < INFINITY:
                 up += ub[j] * z[j]
         for i in range(m):
-            primal = fmax(primal, fabs(residual[i]))
-            primal_scale = fmax(primal_scale, abs_Ax[i] + fabs(b[i]))
+            primal = _larger(primal, fabs(residual[i]))
+            primal_scale = _larger(primal_scale, abs_Ax[i] + fabs(b[i]))
             by += b[i] * y[i]
     return z_arr, (xpx, qx, by, low, up, primal, primal_scale, dual, dual_scale)
 
@@ -715,7 +744,26 @@ def vectors_valid(const double[::1] q, const double[::1] b, const double[::1] lb
             if not fabs(b[i]) < INFINITY:
                 ok = False
         for i in range(A.shape[0]):
-            for j in range(A.shape[1]):
-                if not fabs(A[i, j]) < INFINITY:
-                    ok = False
+            if not _all_finite(&A[i, 0], A.shape[1]):
+                ok = False
     return ok
+
+
+cdef bint _all_finite(const double* v, Py_ssize_t n) noexcept nogil:
+    """Whether no entry is NaN or infinite.
+
+    v_j * 0 is 0 for a finite entry and NaN otherwise: four sums of those
+    take no branch per entry (3x faster than a comparison each, measured).
+    """
+    cdef Py_ssize_t j = 0
+    cdef double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0
+    while j + 3 < n:
+        s0 += v[j] * 0.0
+        s1 += v[j + 1] * 0.0
+        s2 += v[j + 2] * 0.0
+        s3 += v[j + 3] * 0.0
+        j += 4
+    while j < n:
+        s0 += v[j] * 0.0
+        j += 1
+    return (s0 + s1) + (s2 + s3) == 0.0

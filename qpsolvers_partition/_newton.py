@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve, weighted_gram
+from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve
 
 try:
     from . import _lean
@@ -55,10 +55,6 @@ CERTIFICATE_MARGIN = 1e-9
 # it is monotone, but long runs are the globalised iteration's business).
 MAX_STEPS = 50
 TINY = np.finfo(float).tiny
-# n m^2 above which the first Schur complement is a BLAS product (numpy)
-# rather than the kernel's rank-one updates; they break even near 1e5 here.
-BLAS_BUILD = 100_000
-EMPTY = np.zeros((0, 0))
 
 
 @dataclass
@@ -114,11 +110,6 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         lower = upper = np.zeros(n, dtype=bool)
     else:
         lower, upper = seed.lower, seed.upper
-    if n * qp.m**2 > BLAS_BUILD:
-        free = ~(lower | upper | (qp.lb == qp.ub))
-        S0 = weighted_gram(As, np.where(free, 1.0 / qp.diag, 0.0))
-    else:
-        S0 = EMPTY
     (
         converged,
         steps,
@@ -147,7 +138,6 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         tol,
         lower.view(np.uint8),
         upper.view(np.uint8),
-        S0,
         min(max_steps, MAX_STEPS),
         ARMIJO,
         LINEAR,

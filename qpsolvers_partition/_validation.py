@@ -6,6 +6,7 @@ naming the argument instead of a numpy traceback from inside the iteration.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,8 +193,12 @@ def _singular(eig: np.ndarray, tol: float = SINGULAR_TOL) -> bool:
     rounding noise of a semidefinite P (the proximal subproblems add a shift
     far larger); anything more negative is a non-convex problem.
     """
-    low = float(eig.min(initial=1.0))
-    top = max(abs(low), float(eig.max(initial=0.0)), 1e-300)
+    return _singular_range(float(eig.min(initial=1.0)), float(eig.max(initial=0.0)), tol)
+
+
+def _singular_range(low: float, high: float, tol: float) -> bool:
+    """:func:`_singular` from the smallest and the largest eigenvalue."""
+    top = max(abs(low), high, 1e-300)
     if low < -SINGULAR_TOL * top:
         raise ValueError(
             f"P is not positive semidefinite (eigenvalue {low:.3g}); the problem is not convex"
@@ -203,10 +208,13 @@ def _singular(eig: np.ndarray, tol: float = SINGULAR_TOL) -> bool:
 
 def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
     """The analysis of a diagonal P: finite entries, then definite or semidefinite."""
-    # min and max propagate NaN and show inf: two reductions check everything.
-    if not (np.isfinite(diag.min(initial=0.0)) and np.isfinite(diag.max(initial=0.0))):
+    if _lean is not None:
+        low, high = _lean.extremes(diag)
+    else:  # min and max propagate NaN
+        low, high = float(diag.min(initial=0.0)), float(diag.max(initial=0.0))
+    if not (math.isfinite(low) and math.isfinite(high)):
         raise ValueError("P contains NaN or infinite entries")
-    return diag, None, _singular(diag, DIAGONAL_SINGULAR_TOL)
+    return diag, None, _singular_range(min(low, 1.0), max(high, 0.0), DIAGONAL_SINGULAR_TOL)
 
 
 def _singular_dense(P: np.ndarray) -> bool:
