@@ -23,7 +23,7 @@ from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
 from libc.string cimport memcpy
 from scipy.linalg.cython_blas cimport dgemv, dsyrk
-from scipy.linalg.cython_lapack cimport dpotrf, dpotrs
+from scipy.linalg.cython_lapack cimport dpotf2, dpotrf, dpotrs
 
 import numpy as np
 
@@ -35,6 +35,11 @@ cdef double RANK_TOL = 1e-14
 # Columns per symmetric rank-k update of S.
 cdef enum:
     CHUNK = 32
+# Below this order LAPACK's unblocked Cholesky is faster than the blocked one
+# (measured: 3.0 against 4.3 us at m = 31, 44 against 68 us at m = 100; at
+# m = 128 the blocked one wins).
+cdef enum:
+    UNBLOCKED_MAX = 112
 
 
 cdef inline double _larger(double a, double b) noexcept nogil:
@@ -183,9 +188,22 @@ cdef void _times_transpose(const double[::1, :] A, const double[::1] y, double[:
           &out[0], &one)
 
 
+cdef int _cholesky(double[:, ::1] L) noexcept nogil:
+    """LAPACK's Cholesky of L in place; nonzero when L is not positive definite.
+
+    The C-ordered lower triangle is LAPACK's (column-major) upper one.
+    """
+    cdef int m = <int>L.shape[0], info = 0
+    if m < UNBLOCKED_MAX:
+        dpotf2(b"U", &m, &L[0, 0], &m, &info)
+    else:
+        dpotrf(b"U", &m, &L[0, 0], &m, &info)
+    return info
+
+
 cdef int _factor(double[:, ::1] S, double[:, ::1] L) noexcept nogil:
     """Cholesky of S into L; 1 when S is numerically singular (A_F lost rank)."""
-    cdef int m = <int>S.shape[0], info = 0, i
+    cdef int m = <int>S.shape[0], i
     cdef double top = 0.0, low
     for i in range(m):
         if S[i, i] > top:
@@ -193,9 +211,7 @@ cdef int _factor(double[:, ::1] S, double[:, ::1] L) noexcept nogil:
     if not top > 0.0:
         return 1
     memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
-    # The C-ordered lower triangle is LAPACK's (column-major) upper one.
-    dpotrf(b"U", &m, &L[0, 0], &m, &info)
-    if info != 0:
+    if _cholesky(L) != 0:
         return 1
     low = L[0, 0]
     for i in range(m):
@@ -226,7 +242,7 @@ cdef double _factor_shifted(double[:, ::1] S, double[:, ::1] L, double mu) noexc
 
     ``_kkt.factor_shifted``; returns the shift used.
     """
-    cdef int m = <int>S.shape[0], info = 1, i
+    cdef int m = <int>S.shape[0], i
     cdef double top = _top(S)
     if not top > 0.0:
         top = 2.2250738585072014e-308
@@ -236,8 +252,7 @@ cdef double _factor_shifted(double[:, ::1] S, double[:, ::1] L, double mu) noexc
         memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
         for i in range(m):
             L[i, i] += mu
-        dpotrf(b"U", &m, &L[0, 0], &m, &info)
-        if info == 0:
+        if _cholesky(L) == 0:
             return mu
         mu *= 10.0
 
@@ -253,8 +268,8 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
 
     The same scaling as ``_active_set.DualProblem`` (1 / max_j |A_ij|, rows
     of zeros left alone), so that the globalised iteration can continue from
-    the loop's y. Returns ``(As, row_scale, row_sum, b, abs_b)``: the scaled
-    A, column-major (the Schur updates gather its columns), the scales,
+    the loop's y. Returns ``(As, rows)``: the scaled A, column-major (the
+    Schur updates gather its columns), and the (4, m) rows of the scales,
     sum_j |As_ij|, the scaled b and its |b|.
     """
     cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
@@ -278,7 +293,7 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
                 a = A[i, j] * scale[i]
                 column[i] = a
                 total[i] += fabs(a)
-    return As_arr, vec[0], vec[1], vec[2], vec[3]
+    return As_arr, vec
 
 
 cdef double _evaluate(const double[::1, :] As, const double[::1] q,
@@ -345,18 +360,26 @@ cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
     cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
     cdef double vj, size, term, gap = 0.0, scale = 0.0
     cdef const double* column
+    cdef double w_sum = 0.0
+    for i in range(m):
+        w_sum += fabs(w[i])
     for j in range(n):
         v[j] = 0.0
     _times_transpose(As, w, v)
     for j in range(n):
-        size = 0.0
-        column = &As[0, j]
-        for i in range(m):
-            size += fabs(column[i]) * fabs(w[i])
         vj = v[j]
-        # Entries of A'w at rounding level are zeros (w in a left null space).
-        if fabs(vj) <= 1e-13 * size or vj == 0.0:
+        if vj == 0.0:
             continue
+        # Entries of A'w at rounding level are zeros (w in a left null space).
+        # Rows have unit max-norm, so sum_i |A_ij| |w_i| <= |w|_1: most
+        # entries pass without that sum.
+        if fabs(vj) <= 1e-13 * w_sum:
+            size = 0.0
+            column = &As[0, j]
+            for i in range(m):
+                size += fabs(column[i]) * fabs(w[i])
+            if fabs(vj) <= 1e-13 * size:
+                continue
         term = vj * (lb[j] if vj > 0.0 else ub[j])
         if not fabs(term) < INFINITY:
             return -INFINITY
@@ -399,10 +422,8 @@ cdef double _penalty(const double[::1] y, const double[::1] anchor, double mu) n
 
 def newton_loop(
     const double[::1, :] As,
-    const double[::1] b,
-    const double[::1] abs_b,
-    const double[::1] row_sum,
-    const double[::1] floor,
+    const double[:, ::1] rows,
+    double eps_abs,
     const double[::1] q,
     const double[::1] p,
     const double[::1] lb,
@@ -426,16 +447,19 @@ def newton_loop(
 
     The first step goes from the KKT point of the seeded partition
     (``lower_in``, ``upper_in``; variables with lb = ub are fixed whatever
-    the seed) at y = 0. As in ``_active_set.solve_dual``: a unit step without sufficient
-    increase goes through the line search (geometric bracketing, then
+    the seed) at y = 0. As in ``_active_set.solve_dual``: a unit step without
+    sufficient increase goes through the line search (geometric bracketing, then
     Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
     (``prox_start`` times the largest diagonal entry of S at first) and moves
     the anchor, dividing mu by 10, whenever |ascent| <= ``prox_solved`` |g|.
     A nearly linear piece, a line search without increase, a Newton step on
     one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
 
-    Returns ``(converged, steps, y, x, u, g, abs_Ax, c, residual,
-    searched, singular, mu, anchor)``; when not converged only ``steps``,
+    ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
+    tolerance of the caller's rows.
+
+    Returns ``(converged, steps, y, x, u, g, abs_Ax, ATy, residual,
+    searched, singular, mu, anchor, stop)``; when not converged only ``steps``,
     ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
     the proximal term in force there: mu = 0 when none). ``searched``,
     ``singular``: whether a line search ran, whether S was singular at some
@@ -453,7 +477,7 @@ def newton_loop(
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
-    work_arr = np.empty(5 * n + (7 + 2 * CHUNK) * m + 2 * m * m)
+    work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m)
     flags_arr = np.empty(3 * n, dtype=np.uint8)
     cdef double[::1] work = work_arr
     cdef unsigned char[::1] flags = flags_arr
@@ -463,8 +487,10 @@ def newton_loop(
     cdef double[::1] y = work[o:o + m], y_new = work[o + m:o + 2 * m]
     cdef double[::1] g = work[o + 2 * m:o + 3 * m], asc = work[o + 3 * m:o + 4 * m]
     cdef double[::1] step = work[o + 4 * m:o + 5 * m], anchor = work[o + 5 * m:o + 6 * m]
-    cdef double[::1] abs_ax = work[o + 6 * m:o + 7 * m], buf = work[o + 7 * m:o + (7 + 2 * CHUNK) * m]
-    o += (7 + 2 * CHUNK) * m
+    cdef double[::1] abs_ax = work[o + 6 * m:o + 7 * m], floor = work[o + 7 * m:o + 8 * m]
+    cdef double[::1] buf = work[o + 8 * m:o + (8 + 2 * CHUNK) * m]
+    o += (8 + 2 * CHUNK) * m
+    cdef const double[::1] row_sum = rows[1], b = rows[2], abs_b = rows[3]
     cdef double[:, ::1] S = <double[:m, :m]> &work[o]
     cdef double[:, ::1] L = <double[:m, :m]> &work[o + m * m]
     cdef unsigned char[::1] free = flags[0:n], new_free = flags[n:2 * n], none = flags[2 * n:3 * n]
@@ -472,6 +498,8 @@ def newton_loop(
         for i in range(m):
             y[i] = 0.0
             anchor[i] = 0.0
+            # The absolute tolerance in scaled rows; tiny keeps the bound positive.
+            floor[i] = eps_abs * rows[0, i] + 2.2250738585072014e-308
             for j in range(m):
                 S[i, j] = 0.0
         for j in range(n):
@@ -585,10 +613,10 @@ def newton_loop(
             changed = 0
             n_free = 0
             for j in range(n):
-                new_free[j] = (u[j] >= lb[j]) and (u[j] <= ub[j]) and lb[j] != ub[j]
+                # Bitwise, not short-circuit: no branch to mispredict per variable.
+                new_free[j] = (u[j] >= lb[j]) & (u[j] <= ub[j]) & (lb[j] != ub[j])
                 n_free += new_free[j]
-                if new_free[j] != free[j]:
-                    changed += 1
+                changed += new_free[j] != free[j]
             memcpy(&y[0], &y_new[0], m * sizeof(double))
             obj = new_obj
             steps = k
@@ -668,6 +696,8 @@ def newton_loop(
         if converged:
             memcpy(&y[0], &y_new[0], m * sizeof(double))
             steps = k
+            for j in range(n):
+                c[j] -= q[j]
     o = 5 * n
     # Views of the work arrays: they are not reused after this call.
     return (converged, steps, work_arr[o:o + m], work_arr[0:n],

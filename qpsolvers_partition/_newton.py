@@ -54,7 +54,6 @@ CERTIFICATE_MARGIN = 1e-9
 # Steps before the globalised iteration takes over (a lean step never cycles,
 # it is monotone, but long runs are the globalised iteration's business).
 MAX_STEPS = 50
-TINY = np.finfo(float).tiny
 
 
 @dataclass
@@ -104,12 +103,11 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     ``seed`` is a ``_box.Partition`` or None (cold: every variable free).
     Returns :class:`Converged` or :class:`Handoff`.
     """
-    As, scale, row_sum, b, abs_b = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
-    n = qp.n
+    As, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
     if seed is None:
-        lower = upper = np.zeros(n, dtype=bool)
+        lower = upper = np.zeros(qp.n, dtype=np.uint8)
     else:
-        lower, upper = seed.lower, seed.upper
+        lower, upper = seed.lower.view(np.uint8), seed.upper.view(np.uint8)
     (
         converged,
         steps,
@@ -118,7 +116,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         u,
         g,
         abs_Ax,
-        c,
+        ATy,
         residual,
         searched,
         singular,
@@ -127,17 +125,15 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         stop,
     ) = _lean.newton_loop(
         As,
-        b,
-        abs_b,
-        row_sum,
-        eps_abs * scale + TINY,
+        rows,
+        eps_abs,
         qp.q,
         qp.diag,
         qp.lb,
         qp.ub,
         tol,
-        lower.view(np.uint8),
-        upper.view(np.uint8),
+        lower,
+        upper,
         min(max_steps, MAX_STEPS),
         ARMIJO,
         LINEAR,
@@ -152,7 +148,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     )
     safeguards = ["line_search"] * searched + ["singular_schur"] * singular
     if converged:
-        return Converged(y, x, u, g, abs_Ax, c - qp.q, residual, steps, scale, safeguards)
+        return Converged(y, x, u, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
     return Handoff(y, steps, safeguards, mu, anchor, stop)
 
 
