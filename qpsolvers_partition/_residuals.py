@@ -32,9 +32,8 @@ def kkt_point(
     else:
         z_box, terms = _terms(qp, x, y, fixed, residual, absAx, ATy)
     x_Px, q_x, b_y, low, up, primal, primal_scale, dual, dual_scale = terms
-    gap_terms = (x_Px, q_x, b_y, low, up)
-    gap = abs(sum(gap_terms))
-    gap_scale = max(1.0, *(abs(t) for t in gap_terms))
+    gap = abs(x_Px + q_x + b_y + low + up)
+    gap_scale = max(1.0, abs(x_Px), abs(q_x), abs(b_y), abs(low), abs(up))
     return z_box, {
         "objective": 0.5 * x_Px + q_x,
         "primal_residual": primal,

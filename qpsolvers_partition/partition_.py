@@ -27,7 +27,7 @@ from ._proximal import solve_proximal
 from ._residuals import kkt_point
 from ._validation import BoxQP, normalize
 
-SETTINGS = tuple(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
+SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
 
 def partition_solve_problem(
@@ -93,7 +93,7 @@ def solve_with_curvature(
     """
     build_start = time.perf_counter()
     active_set = settings.pop("active_set", None)
-    unknown = set(settings) - set(SETTINGS)
+    unknown = settings.keys() - SETTINGS
     if unknown:
         raise ParamError(
             f"unknown setting(s) {sorted(unknown)} for the partition solver; "
@@ -210,7 +210,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     if not solution.found:
         return solution
     x, y = result.x, result.y
-    fixed = ~result.partition.free
+    fixed = result.partition.lower | result.partition.upper
     z_box, kkt = kkt_point(qp, x, y, fixed, result.products)
     lower_active = fixed & (z_box <= 0.0)
     rows: list = []
@@ -236,7 +236,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     extras["active_set"] = ActiveSet(
         G_indices=rows,
         lb_indices=np.flatnonzero(lower_active).tolist(),
-        ub_indices=np.flatnonzero(fixed & ~lower_active).tolist(),
+        ub_indices=np.flatnonzero(fixed ^ lower_active).tolist(),
     )
     extras["kkt"] = {k: v for k, v in kkt.items() if k != "objective"}
     return solution
