@@ -9,7 +9,8 @@
    t_partition (above 1: partition is faster), the geometric mean against the
    fastest peer, and the slowest comparison (partition must never be slower).
 2. The linear-algebra limit: one Schur complement build, its Cholesky
-   factorisation and one solve (numpy/scipy), on the same instance.
+   factorisation and one solve (numpy/scipy), on the same instance; also
+   with P passed as ``scipy.sparse.diags`` (no O(n^2) scan of a dense P).
 3. A smooth 100 Hz motion of a 508-muscle model whose moment arms change with
    the pose: cold frames, warm frames (``PartitionSolver``), frames per second,
    against the fastest peer's per-frame time.
@@ -29,6 +30,7 @@ import warnings
 import numpy as np
 import qpsolvers
 import scipy.linalg as sla
+import scipy.sparse as spa
 
 from . import environment, solvers
 from .corpora.synthetic import moment_arm_matrix, muscle_problem
@@ -106,6 +108,12 @@ def limit_time(problem: qpsolvers.Problem, repeats: int) -> float:
     return float(np.median(samples))
 
 
+def _sparse_diagonal(problem: qpsolvers.Problem) -> qpsolvers.Problem:
+    """The problem with its (diagonal) P as a scipy.sparse DIA matrix."""
+    P = spa.diags(np.diag(problem.P))
+    return qpsolvers.Problem(P, problem.q, A=problem.A, b=problem.b, lb=problem.lb, ub=problem.ub)
+
+
 def geometric_mean(values) -> float:
     values = np.asarray(values, dtype=float)
     values = values[np.isfinite(values) & (values > 0)]
@@ -121,13 +129,17 @@ def report_families(families, names, repeats: int) -> None:
         ratios = {n: med[n] / part for n in peers}
         fastest = np.nanmin(np.vstack([med[n] for n in peers]), axis=0)
         limit = np.array([limit_time(p, repeats) for p in problems])
+        # The same problems with P given as scipy.sparse.diags: what reading
+        # a dense P (an O(n^2) scan to find it is diagonal) costs partition.
+        sparse_p = median_times([_sparse_diagonal(p) for p in problems], ["partition"], repeats)
         cells = "  ".join(f"{n} {geometric_mean(r):.1f}x" for n, r in ratios.items())
         worst = min(((np.nanmin(r), n) for n, r in ratios.items() if np.isfinite(r).any()))
         print(
             f"{label:20s} n={problems[0].A.shape[1]:4d} m={problems[0].A.shape[0]:3d}  "
             f"partition median {1e3 * np.median(part):.3f} ms  vs fastest peer "
             f"{geometric_mean(fastest / part):.1f}x (geo. mean)  slowest case {worst[0]:.2f}x "
-            f"({worst[1]})  partition / limit {geometric_mean(part / limit):.1f}x"
+            f"({worst[1]})  partition / limit {geometric_mean(part / limit):.1f}x "
+            f"(P sparse: {geometric_mean(sparse_p['partition'] / limit):.1f}x)"
         )
         print(f"{'':20s} {cells}")
 
@@ -193,7 +205,6 @@ def report_motion(n_frames: int, names) -> None:
 
 def report_memory() -> None:
     print("\n== 4. Memory: 5,000 muscles x 100 torques, diagonal P (passed sparse)")
-    import scipy.sparse as spa
 
     mp = muscle_problem(0, "heavy", 5000, 100)
     problem = qpsolvers.Problem(

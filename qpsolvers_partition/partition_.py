@@ -84,12 +84,15 @@ def solve_with_curvature(
     initvals: np.ndarray | None,
     verbose: bool,
     curvature: tuple | None,
+    seed: Partition | None = None,
     **settings,
 ) -> tuple[Solution, tuple]:
     """:func:`partition_solve_problem`, reusing a known analysis of P.
 
     Returns the solution and ``curvature``, the analysis of P that a later
     call with the very same P may pass back (see ``_validation.normalize``).
+    ``seed``, when given, is the initial fixed set (problems without G),
+    instead of one made from ``initvals`` or the ``active_set`` setting.
     """
     build_start = time.perf_counter()
     active_set = settings.pop("active_set", None)
@@ -102,7 +105,8 @@ def solve_with_curvature(
     qp = normalize(*problem.unpack(), curvature=curvature)
     if curvature is None and qp.ineq is None:
         curvature = (qp.diag, qp.P, qp.singular)
-    seed = _seed(qp, initvals, active_set)
+    if seed is None or qp.ineq is not None:
+        seed = _seed(qp, initvals, active_set)
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
     try:

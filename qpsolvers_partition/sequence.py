@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import qpsolvers
 
+from ._box import Partition
 from .partition_ import solve_with_curvature
 
 
@@ -40,6 +41,7 @@ class PartitionSolver:
         self._shape: tuple | None = None
         self._P = None
         self._curvature: tuple | None = None
+        self._fixed: tuple = (None, None)
 
     def reset(self) -> None:
         """Forget the last active set (the next solve is cold)."""
@@ -53,14 +55,22 @@ class PartitionSolver:
             self._shape = shape
         if problem.P is not self._P or problem.G is not None:
             self._P, self._curvature = problem.P, None
+        warm = self.warm_start and self.active_set is not None
+        # The last fixed set as masks, unless active_set was set from outside.
+        fixed = self._fixed[1] if warm and self._fixed[0] is self.active_set else None
         solution, self._curvature = solve_with_curvature(
             problem,
             None,
             False,
             self._curvature,
-            active_set=self.active_set if self.warm_start else None,
+            fixed,
+            active_set=self.active_set if warm else None,
             **self.settings,
         )
         if solution.found:
             self.active_set = solution.extras["active_set"]
+            # Turning the active set's index lists back into masks took 30 us
+            # of a 240 us warm frame; the signs of z_box give the same set.
+            z = solution.z_box
+            self._fixed = (self.active_set, Partition(z < 0.0, z > 0.0) if z.size else None)
         return solution
