@@ -42,3 +42,16 @@ def test_changed_P_is_validated_again():
     )
     with pytest.raises(ValueError, match="positive semidefinite"):
         solver.solve(bad)
+
+
+def test_an_active_set_assigned_by_the_user_seeds_the_next_solve():
+    # The solver keeps the last fixed set as masks too; an active set set
+    # from outside must win over them.
+    first, _, third = motion(3, n_muscles=120, n_joints=12)
+    cold = qpsolvers.solve_problem(third, solver="partition")
+    solver = PartitionSolver()
+    assert solver.solve(first).found
+    solver.active_set = cold.extras["active_set"]
+    seeded = solver.solve(third)
+    assert seeded.found and seeded.extras["iterations"] == 0
+    np.testing.assert_allclose(seeded.x, cold.x, atol=1e-10, rtol=0)
