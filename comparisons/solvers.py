@@ -40,13 +40,16 @@ SETTINGS: dict[str, dict[str, dict]] = {
         DEFAULT: {},
     },
     # https://oxfordcontrol.github.io/ClarabelDocs/stable/api_settings/
-    # Clarabel stops when gap_abs <= tol_gap_abs OR gap_rel <= tol_gap_rel, so
-    # tol_gap_rel = 0 would only forbid convergence on large objectives; both
-    # gap tolerances are set to 1e-9 instead. tol_feas is relative by design.
+    # Clarabel stops when gap_abs <= tol_gap_abs OR gap_rel <= tol_gap_rel.
+    # tol_gap_rel = 0, as in qpbenchmark's high accuracy, makes the absolute
+    # 1e-9 the test: with 1e-9 for both, Clarabel stopped above an absolute
+    # gap of 1e-9 on large objectives and solved 17 of the 34 Maros-Meszaros
+    # problems with n <= 4100, against 30 under qpbenchmark's own settings
+    # (docs/results_maros.md). tol_feas is relative by design.
     "clarabel": {
         HIGH: {
             "tol_gap_abs": 1e-9,
-            "tol_gap_rel": 1e-9,
+            "tol_gap_rel": 0.0,
             "tol_feas": 1e-9,
             "tol_ktratio": 1e-8,
             "max_iter": 500,
