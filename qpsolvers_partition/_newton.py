@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve, weighted_gram
+from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve
 
 try:
     from . import _lean
@@ -54,11 +54,6 @@ CERTIFICATE_MARGIN = 1e-9
 # Steps before the globalised iteration takes over (a lean step never cycles,
 # it is monotone, but long runs are the globalised iteration's business).
 MAX_STEPS = 50
-TINY = np.finfo(float).tiny
-# n m^2 above which the first Schur complement is a BLAS product (numpy)
-# rather than the kernel's rank-one updates; they break even near 1e5 here.
-BLAS_BUILD = 100_000
-EMPTY = np.zeros((0, 0))
 
 
 @dataclass
@@ -108,17 +103,11 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     ``seed`` is a ``_box.Partition`` or None (cold: every variable free).
     Returns :class:`Converged` or :class:`Handoff`.
     """
-    As, scale, row_sum, b, abs_b = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
-    n = qp.n
+    As, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
     if seed is None:
-        lower = upper = np.zeros(n, dtype=bool)
+        lower = upper = np.zeros(qp.n, dtype=np.uint8)
     else:
-        lower, upper = seed.lower, seed.upper
-    if n * qp.m**2 > BLAS_BUILD:
-        free = ~(lower | upper | (qp.lb == qp.ub))
-        S0 = weighted_gram(As, np.where(free, 1.0 / qp.diag, 0.0))
-    else:
-        S0 = EMPTY
+        lower, upper = seed.lower.view(np.uint8), seed.upper.view(np.uint8)
     (
         converged,
         steps,
@@ -127,7 +116,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         u,
         g,
         abs_Ax,
-        c,
+        ATy,
         residual,
         searched,
         singular,
@@ -136,18 +125,15 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         stop,
     ) = _lean.newton_loop(
         As,
-        b,
-        abs_b,
-        row_sum,
-        eps_abs * scale + TINY,
+        rows,
+        eps_abs,
         qp.q,
         qp.diag,
         qp.lb,
         qp.ub,
         tol,
-        lower.view(np.uint8),
-        upper.view(np.uint8),
-        S0,
+        lower,
+        upper,
         min(max_steps, MAX_STEPS),
         ARMIJO,
         LINEAR,
@@ -162,7 +148,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     )
     safeguards = ["line_search"] * searched + ["singular_schur"] * singular
     if converged:
-        return Converged(y, x, u, g, abs_Ax, c - qp.q, residual, steps, scale, safeguards)
+        return Converged(y, x, u, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
     return Handoff(y, steps, safeguards, mu, anchor, stop)
 
 

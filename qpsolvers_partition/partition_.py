@@ -27,7 +27,7 @@ from ._proximal import solve_proximal
 from ._residuals import kkt_point
 from ._validation import BoxQP, normalize
 
-SETTINGS = tuple(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
+SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
 
 def partition_solve_problem(
@@ -84,16 +84,19 @@ def solve_with_curvature(
     initvals: np.ndarray | None,
     verbose: bool,
     curvature: tuple | None,
+    seed: Partition | None = None,
     **settings,
 ) -> tuple[Solution, tuple]:
     """:func:`partition_solve_problem`, reusing a known analysis of P.
 
     Returns the solution and ``curvature``, the analysis of P that a later
     call with the very same P may pass back (see ``_validation.normalize``).
+    ``seed``, when given, is the initial fixed set (problems without G),
+    instead of one made from ``initvals`` or the ``active_set`` setting.
     """
     build_start = time.perf_counter()
     active_set = settings.pop("active_set", None)
-    unknown = set(settings) - set(SETTINGS)
+    unknown = settings.keys() - SETTINGS
     if unknown:
         raise ParamError(
             f"unknown setting(s) {sorted(unknown)} for the partition solver; "
@@ -102,7 +105,8 @@ def solve_with_curvature(
     qp = normalize(*problem.unpack(), curvature=curvature)
     if curvature is None and qp.ineq is None:
         curvature = (qp.diag, qp.P, qp.singular)
-    seed = _seed(qp, initvals, active_set)
+    if seed is None or qp.ineq is not None:
+        seed = _seed(qp, initvals, active_set)
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
     try:
@@ -210,7 +214,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     if not solution.found:
         return solution
     x, y = result.x, result.y
-    fixed = ~result.partition.free
+    fixed = result.partition.lower | result.partition.upper
     z_box, kkt = kkt_point(qp, x, y, fixed, result.products)
     lower_active = fixed & (z_box <= 0.0)
     rows: list = []
@@ -236,7 +240,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     extras["active_set"] = ActiveSet(
         G_indices=rows,
         lb_indices=np.flatnonzero(lower_active).tolist(),
-        ub_indices=np.flatnonzero(fixed & ~lower_active).tolist(),
+        ub_indices=np.flatnonzero(fixed ^ lower_active).tolist(),
     )
     extras["kkt"] = {k: v for k, v in kkt.items() if k != "objective"}
     return solution
