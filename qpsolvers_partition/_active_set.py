@@ -63,6 +63,10 @@ from ._newton import (
 from ._sparse_curvature import SparseCurvature
 from ._validation import BoxQP
 
+# A converged iterate whose residual is still above this fraction of the row
+# tolerance gets one more Newton step (see :func:`_refined`).
+REFINE_ABOVE = 1e-2
+
 
 @dataclass
 class Settings:
@@ -353,6 +357,8 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         it = _reweigh(it, prox)
     previous = None
     stalls = 0
+    # The factor of the last Newton step and the free set it was built for.
+    reduced, factored = None, None
     # The iterate at index k is the point after k + 1 Newton steps.
     for k in range(max(steps - 1, 0), settings.max_iter + 1):
         abs_g = np.abs(it.g)
@@ -364,9 +370,14 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if settings.verbose:
             free = int(it.point.partition.free.sum())
             print(f"partition it {k:3d}  free {free:5d}  |g|/tol {res:9.3e}  d(y) {it.value:.12e}")
-        if res <= 1.0:
-            return _result("optimal", dual, it, k, safeguards, residual=res)
         free = it.point.partition.free
+        if res <= 1.0:
+            if res > REFINE_ABOVE:
+                if reduced is None or reduced.singular or not np.array_equal(free, factored):
+                    reduced = factor_reduced(dual.curv.schur(it.point))
+                if reduced is not None:
+                    it, res = _refined(dual, it, reduced, settings, res)
+            return _result("optimal", dual, it, k, safeguards, residual=res)
         size = float(np.abs(it.y).max())
         if previous is not None:
             last_free, last_res, last_value, last_size = previous
@@ -387,7 +398,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if k == settings.max_iter:
             break
         S = dual.curv.schur(it.point)
-        reduced = factor_reduced(S)
+        reduced, factored = factor_reduced(S), free
         if reduced is not None:
             if prox is not None:  # a nonsingular piece: plain Newton again
                 prox = None
@@ -423,6 +434,24 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
             return _result("optimal", dual, polished, k, safeguards, residual=res)
         return _result("stalled", dual, it, k, safeguards, residual=res)
     return _result("max_iter", dual, it, k, safeguards, residual=res)
+
+
+def _refined(dual: DualProblem, it: _Iterate, reduced, settings: Settings, res: float):
+    """One more Newton step on a converged iterate, kept if it lowers the residual.
+
+    ``reduced`` is the factor of S for the iterate's partition. On that piece
+    d is quadratic and the step lands on its maximiser up to rounding: the
+    residual goes from the tolerance (1e-12 relative) to rounding level, and
+    with it the duality gap y'(b - Ax), which is only as small as |y| |g|
+    (measured: STCQP1's absolute gap 8e-8 after 9 steps, 1.5e-10 after 10).
+    The compiled kernel's solves (muscle problems) do without this step.
+    """
+    part = it.point.partition
+    trial = dual.evaluate(it.y + reduced.newton_step(it.g), part)
+    if not np.array_equal(trial.point.partition.free, part.free):
+        return it, res
+    trial_res = float((np.abs(trial.g) / dual.row_tolerance(trial, settings)).max())
+    return (trial, trial_res) if trial_res < res else (it, res)
 
 
 def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | None:
