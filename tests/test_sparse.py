@@ -74,10 +74,7 @@ def test_large_sparse_problem_in_bounded_memory(flat_every):
     n, m = 100_000, 100
     problem = large_problem(n, m, flat_every)
     data = problem.A.data.nbytes + problem.A.indices.nbytes + 5 * n * 8
-    tracemalloc.start()
-    sol = solve(problem)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    sol, peak = _solve_traced(problem)
     assert sol.found, sol.extras
     assert kkt_rel(sol) <= 1e-9
     # Measured 12 and 15 MB for 5 MB of data: a dense n x n or n x m would be 800 MB.
@@ -296,10 +293,17 @@ def test_large_sparse_schur_in_bounded_memory():
     m = 5000
     problem = staircase_problem(8, m, per_row=10)
     assert problem.A.shape[1] > 50_000
-    tracemalloc.start()
-    sol = solve(problem)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    sol, peak = _solve_traced(problem)
     assert sol.found, sol.extras
     assert kkt_rel(sol) <= 1e-9
     assert peak <= 0.1 * 8 * m * m, peak
+
+
+def _solve_traced(problem):
+    """The solution and the peak memory traced while solving."""
+    tracemalloc.start()
+    try:
+        sol = solve(problem)
+        return sol, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
