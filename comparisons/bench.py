@@ -109,9 +109,11 @@ def limit_time(problem: qpsolvers.Problem, repeats: int) -> float:
 
 
 def _sparse_diagonal(problem: qpsolvers.Problem) -> qpsolvers.Problem:
-    """The problem with its (diagonal) P as a scipy.sparse DIA matrix."""
+    """The problem with its (dense, diagonal) P as a scipy.sparse DIA matrix."""
     P = spa.diags(np.diag(problem.P))
-    return qpsolvers.Problem(P, problem.q, A=problem.A, b=problem.b, lb=problem.lb, ub=problem.ub)
+    return qpsolvers.Problem(
+        P, problem.q, problem.G, problem.h, problem.A, problem.b, problem.lb, problem.ub
+    )
 
 
 def geometric_mean(values) -> float:

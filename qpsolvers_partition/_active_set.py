@@ -63,6 +63,8 @@ from ._newton import (
 from ._sparse_curvature import SparseCurvature
 from ._validation import BoxQP
 
+# Steps between certificate tests while the residual does not contract.
+CERTIFICATE_EVERY = 8
 # A converged iterate whose residual is still above this fraction of the row
 # tolerance gets one more Newton step (see :func:`_refined`).
 REFINE_ABOVE = 1e-2
@@ -377,7 +379,9 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
             if res > REFINE_ABOVE:
                 if reduced is None or reduced.singular or not np.array_equal(free, factored):
                     reduced = _refinement_factor(dual.curv.schur(it.point))
-                it, res = _refined(dual, it, reduced, settings, res)
+                refined = _refined(dual, it, reduced, settings, res)
+                if refined is not None:
+                    (it, res), k = refined, k + 1
             return _result("optimal", dual, it, k, safeguards, residual=res)
         size = float(np.abs(it.y).max())
         if previous is not None:
@@ -390,8 +394,11 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
             if stalls >= 3:
                 break
             # On an infeasible problem y grows without bound while the residual
-            # does not contract: only then look for a certificate.
-            if res >= 0.5 * last_res and size > 2.0 * last_size:
+            # does not contract: only then look for a certificate. With a
+            # proximal term y grows only linearly: look every few steps too
+            # (measured: an infeasible 10 x 9 problem went 200 steps without).
+            growing = size > 2.0 * last_size or k % CERTIFICATE_EVERY == 0
+            if res >= 0.5 * last_res and growing:
                 cert = _certificate(dual, it)
                 if cert is not None:
                     return _result("primal_infeasible", dual, it, k, safeguards, certificate=cert)
@@ -451,9 +458,11 @@ def _refinement_factor(S):
 
 
 def _refined(dual: DualProblem, it: _Iterate, reduced, settings: Settings, res: float):
-    """One more Newton step on a converged iterate, kept if it lowers the residual.
+    """One more Newton step on a converged iterate: (iterate, residual) or None.
 
-    ``reduced`` is the factor of S for the iterate's partition. On that piece
+    The step is kept (not None) if it keeps the free set and the dual value
+    and lowers the residual. ``reduced`` is the factor of S for the iterate's
+    free set. On that piece
     d is quadratic and the step lands on its maximiser up to rounding: the
     residual goes from the tolerance (1e-12 relative) to rounding level, and
     with it the duality gap y'(b - Ax), which is only as small as |y| |g|
@@ -463,9 +472,13 @@ def _refined(dual: DualProblem, it: _Iterate, reduced, settings: Settings, res: 
     part = it.point.partition
     trial = dual.evaluate(it.y + reduced.newton_step(it.g), part)
     if not np.array_equal(trial.point.partition.free, part.free):
-        return it, res
+        return None
+    # An ascent step on d (the rounding of d aside): a shifted step must not
+    # trade the residual for a worse dual value (a y grown along null(S)).
+    if trial.value < it.value - 1e3 * np.finfo(float).eps * abs(it.value):
+        return None
     trial_res = float((np.abs(trial.g) / dual.row_tolerance(trial, settings)).max())
-    return (trial, trial_res) if trial_res < res else (it, res)
+    return (trial, trial_res) if trial_res < res else None
 
 
 def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | None:

@@ -89,7 +89,7 @@ def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
 
 
 def extremes(const double[::1] v):
-    """(min, max) of v in one pass, both NaN when v has a NaN; (0, 0) when empty."""
+    """(min, max) of v in one pass; both NaN when v has a NaN or an infinite entry."""
     cdef Py_ssize_t n = v.shape[0], j
     cdef double low, high, total = 0.0
     if n == 0:
@@ -372,7 +372,7 @@ cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
         if vj == 0.0:
             continue
         # Entries of A'w at rounding level are zeros (w in a left null space).
-        # Rows have unit max-norm, so sum_i |A_ij| |w_i| <= |w|_1: most
+        # Rows have max-norm 1 (or 0), so sum_i |A_ij| |w_i| <= |w|_1: most
         # entries pass without that sum.
         if fabs(vj) <= 1e-13 * w_sum:
             size = 0.0
@@ -457,7 +457,8 @@ def newton_loop(
     one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
 
     ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
-    tolerance of the caller's rows.
+    tolerance of the caller's rows. A must have rows (m > 0: LAPACK's
+    leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, u, g, abs_Ax, ATy, residual,
     searched, singular, mu, anchor, stop)``; when not converged only ``steps``,
@@ -655,8 +656,8 @@ def newton_loop(
                     mu *= 0.1
                     memcpy(&anchor[0], &y[0], m * sizeof(double))
             if changed > 0:
-                # Rank-one updates of S, or a rebuild from its free columns
-                # when fewer. Downdates cancel: their rounding, eps times
+                # Updates of S by the changed columns, or a rebuild from its
+                # free columns when fewer. Downdates cancel: their rounding, eps times
                 # their mass, must stay far below S itself (curvatures 1e16
                 # apart, as in the proximal subproblems of LP-like problems,
                 # made an updated S garbage), and a rebuild every

@@ -208,13 +208,15 @@ def _singular_range(low: float, high: float, tol: float) -> bool:
 
 def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
     """The analysis of a diagonal P: finite entries, then definite or semidefinite."""
+    if diag.size == 0:
+        return diag, None, False
     if _lean is not None:
         low, high = _lean.extremes(diag)
     else:  # min and max propagate NaN
-        low, high = float(diag.min(initial=0.0)), float(diag.max(initial=0.0))
+        low, high = float(diag.min()), float(diag.max())
     if not (math.isfinite(low) and math.isfinite(high)):
         raise ValueError("P contains NaN or infinite entries")
-    return diag, None, _singular_range(min(low, 1.0), max(high, 0.0), DIAGONAL_SINGULAR_TOL)
+    return diag, None, _singular_range(low, high, DIAGONAL_SINGULAR_TOL)
 
 
 def _singular_dense(P: np.ndarray) -> bool:

@@ -107,6 +107,9 @@ def solve_with_curvature(
         curvature = (qp.diag, qp.P, qp.singular)
     if seed is None or qp.ineq is not None:
         seed = _seed(qp, initvals, active_set)
+    else:
+        # A seed from an earlier frame may name a bound that is now infinite.
+        seed = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
     try:

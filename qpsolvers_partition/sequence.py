@@ -70,7 +70,8 @@ class PartitionSolver:
         if solution.found:
             self.active_set = solution.extras["active_set"]
             # Turning the active set's index lists back into masks took 30 us
-            # of a 240 us warm frame; the signs of z_box give the same set.
+            # of a 240 us warm frame; the signs of z_box give the same set but
+            # for fixed variables with z = 0 (seeded free: a seed is a guess).
             z = solution.z_box
             self._fixed = (self.active_set, Partition(z < 0.0, z > 0.0) if z.size else None)
         return solution

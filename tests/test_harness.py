@@ -196,3 +196,13 @@ def test_gate_holds_interior_point_peers_to_the_objective():
     assert [v.rule for v in gate.evaluate([ref, lower])] == ["better-objective"]
     assert gate.evaluate([ref, close]) == []
     assert gate.evaluate([ref, infeasible]) == []
+
+
+@pytest.mark.parametrize("name", ["AUG2DC", "STCQP1"])
+def test_refinement_step_reaches_the_absolute_gap_of_qpbenchmark(name):
+    # Both are found at the 1e-12 row tolerance with absolute gaps of 7.9e-9
+    # and 8.2e-8 without the refinement step (STCQP1's final S is singular).
+    (bp,) = maros.load(max_n=100_000, names={name})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import qpsolvers
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from problems import PEERS, kkt_rel, qpsolvers_kkt_rel, random_problem, solve
 
@@ -86,6 +86,9 @@ def infeasible_problem(seed: int, n: int, m: int, inconsistent: bool):
     m=st.integers(1, 10),
     inconsistent=st.booleans(),
 )
+# Found by the stress profile: a proximal iteration whose y grew too slowly
+# to trigger the certificate test (200 steps before the fix, 8 after).
+@example(seed=22684, n=9, m=10, inconsistent=False)
 def test_infeasible_problems_are_reported(seed, n, m, inconsistent):
     problem, A, b = infeasible_problem(seed, n, m, inconsistent)
     sol = solve(problem)

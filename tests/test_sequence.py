@@ -55,3 +55,16 @@ def test_an_active_set_assigned_by_the_user_seeds_the_next_solve():
     seeded = solver.solve(third)
     assert seeded.found and seeded.extras["iterations"] == 0
     np.testing.assert_allclose(seeded.x, cold.x, atol=1e-10, rtol=0)
+
+
+def test_a_seeded_bound_that_became_infinite_is_not_used():
+    # Frame 1 fixes x0 at its lower bound; frame 2 drops that bound.
+    P, A, b = np.eye(4), np.ones((1, 4)), np.array([0.5])
+    q, ub = np.array([1.0, 1.0, -1.0, 0.0]), np.ones(4)
+    first = qpsolvers.Problem(P, q, A=A, b=b, lb=np.zeros(4), ub=ub)
+    second = qpsolvers.Problem(P, q, A=A, b=b, lb=np.array([-np.inf, 0.0, 0.0, 0.0]), ub=ub)
+    solver = PartitionSolver()
+    assert solver.solve(first).found and 0 in solver.active_set.lb_indices
+    warm, cold = solver.solve(second), qpsolvers.solve_problem(second, solver="partition")
+    assert warm.found and cold.found
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-12, rtol=0)

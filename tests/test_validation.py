@@ -163,3 +163,20 @@ def test_tiny_diagonal_curvature_is_curvature():
     assert sol.obj <= peer.obj + 1e-12 * abs(peer.obj)
     P = np.diag([1.0, 1e-30, 2.0])  # far below 1e-24 of the largest: a zero
     assert normalize(P, np.ones(3), lb=np.zeros(3), ub=np.ones(3)).singular
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize(
+    "diag, singular",
+    [([1.0, 2.0], False), ([1e25, 1e25], False), ([1.0, 0.0], True), ([], False)],
+)
+def test_diagonal_curvature_is_analysed_alike_with_and_without_the_kernel(
+    monkeypatch, compiled, diag, singular
+):
+    # The numpy fallback once took min(0, p) for the smallest curvature and
+    # sent every diagonal P to the proximal loop.
+    from qpsolvers_partition import _validation
+
+    if not compiled:
+        monkeypatch.setattr(_validation, "_lean", None)
+    assert _validation._diagonal_curvature(np.array(diag))[2] is singular
