@@ -36,6 +36,13 @@ cdef double RANK_TOL = 1e-14
 # updates at 508 x 30 than 32 columns).
 cdef enum:
     CHUNK = 128
+# Entries per BLAS matrix-vector product. OpenBLAS splits a product of more
+# than 2304 x 4 = 9216 entries (its default threshold) over threads, which
+# wait for a busy core: measured at 5,000 x 100 with both cores busy, 80 ms
+# per solve threaded against 10 ms in blocks of this size (17 ms with
+# OPENBLAS_NUM_THREADS=1 unblocked); on a quiet machine blocks cost nothing.
+cdef enum:
+    SERIAL_ENTRIES = 8192
 # Below this order LAPACK's unblocked Cholesky is faster than the blocked one
 # (measured: 3.0 against 4.3 us at m = 31, 44 against 68 us at m = 100; at
 # m = 128 the blocked one wins).
@@ -165,28 +172,45 @@ cdef void _symmetric_update(double[:, ::1] S, double* G, int k, double sign) noe
     dsyrk(b"U", b"N", &m, &k, &sign, G, &m, &one, &S[0, 0], &m)
 
 
+cdef int _block_columns(int m) noexcept nogil:
+    """Columns per matrix-vector product: at most ``SERIAL_ENTRIES`` entries."""
+    cdef int width = SERIAL_ENTRIES // m
+    return width if width > 0 else 1
+
+
 cdef void _times(const double[::1, :] A, const double[::1] x, double beta,
                  double[::1] out) noexcept nogil:
-    """out = A x + beta out, by BLAS (3x a plain loop at muscle sizes, measured)."""
-    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1
-    cdef double alpha = 1.0
+    """out = A x + beta out, by BLAS (3x a plain loop at muscle sizes, measured).
+
+    In blocks of columns small enough that OpenBLAS runs them on the calling
+    thread (see ``SERIAL_ENTRIES``).
+    """
+    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1, j = 0, width
+    cdef int block = _block_columns(m)
+    cdef double alpha = 1.0, scale = beta
     cdef Py_ssize_t i
     if n == 0:
         for i in range(m):
             out[i] = beta * out[i]
         return
-    dgemv(b"N", &m, &n, &alpha, <double*>&A[0, 0], &m, <double*>&x[0], &one, &beta,
-          &out[0], &one)
+    while j < n:
+        width = block if n - j > block else n - j
+        dgemv(b"N", &m, &width, &alpha, <double*>&A[0, j], &m, <double*>&x[j], &one,
+              &scale, &out[0], &one)
+        scale = 1.0
+        j += width
 
 
 cdef void _times_transpose(const double[::1, :] A, const double[::1] y, double[::1] out) noexcept nogil:
-    """out += A'y, by BLAS."""
-    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1
+    """out += A'y, by BLAS, in blocks of columns as :func:`_times`."""
+    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1, j = 0, width
+    cdef int block = _block_columns(m)
     cdef double alpha = 1.0
-    if n == 0:
-        return
-    dgemv(b"T", &m, &n, &alpha, <double*>&A[0, 0], &m, <double*>&y[0], &one, &alpha,
-          &out[0], &one)
+    while j < n:
+        width = block if n - j > block else n - j
+        dgemv(b"T", &m, &width, &alpha, <double*>&A[0, j], &m, <double*>&y[0], &one,
+              &alpha, &out[j], &one)
+        j += width
 
 
 cdef int _cholesky(double[:, ::1] L) noexcept nogil:

@@ -67,6 +67,14 @@ def test_kernel_takes_the_same_steps_on_muscle_problems(monkeypatch):
         np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-12)
 
 
+def test_kernel_products_in_many_column_blocks(monkeypatch):
+    # 2,000 x 40 entries: the products with A run in ten blocks of columns.
+    problem = as_problem(muscle_problem(1, "heavy", 2000, 40))
+    compiled, reference = _solve_both(problem, monkeypatch)
+    assert compiled.status == reference.status == "optimal"
+    np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("n", [0, 1, 2, 7, 64])
 def test_offdiagonal_scan_matches_numpy(n):
     rng = np.random.default_rng(n)
