@@ -540,6 +540,7 @@ def newton_loop(
             else:
                 x[j] = -q[j] * inv_p[j]
                 free[j] = 1
+                n_free += 1
         _update_schur(As, inv_p, free, none, S, buf)
         memcpy(&g[0], &b[0], m * sizeof(double))
         _times(As, x, -1.0, g)
@@ -548,7 +549,7 @@ def newton_loop(
         k = 1
         # The first step: the seeded partition's KKT point (regularised when
         # its S is singular, like _active_set's first step).
-        if _factor(S, L) != 0:
+        if n_free < m or _factor(S, L) != 0:
             singular = True
             _factor_shifted(S, L, prox_start * _scale_of(S))
         _solve(L, g, step)
@@ -699,7 +700,11 @@ def newton_loop(
                     updates = 0
                     mass = 0.0
                 memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
-            if _factor(S, L) == 0:
+            # Fewer free variables than rows: S is singular whatever its
+            # computed pivots, which the rounding of downdates (up to eps
+            # times their mass, 1e6 times S) can lift above the rank test
+            # (measured: a 9 x 6 problem whose y then went to 1e12).
+            if n_free >= m and _factor(S, L) == 0:
                 if prox:
                     # A nonsingular piece: plain Newton again, on d itself.
                     obj += _penalty(y, anchor, mu)

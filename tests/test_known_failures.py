@@ -1,9 +1,8 @@
 """Problems the solver does not solve yet.
 
-Each entry is an honest ``found=False`` (never a wrong answer), recorded as an
-xfail (strict where the failure does not depend on the machine's rounding) so
-that a fix shows up as an unexpected pass and the entry moves to the regular
-tests. The LP-like stall of session 1
+Each entry is an honest ``found=False`` (never a wrong answer), recorded as a
+strict xfail so that a fix shows up as an unexpected pass and the entry moves
+to the regular tests. The LP-like stall of session 1
 (``psd_problem(0, 16, 11, 0, False)``) is solved since the proximal loop
 became the proximal method of multipliers, and is now
 ``test_semidefinite.test_linear_program_16x11_matches_highs``.
@@ -45,36 +44,3 @@ def test_wide_curvature_failure_is_honest():
     if "daqp" in qpsolvers.available_solvers:
         peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
         assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable
-
-
-def kernel_blowup_problem() -> qpsolvers.Problem:
-    """n = 9, m = 6, diagonal P with cond 62: easy, yet the kernel fails it.
-
-    Found by the stress profile in session 3, after the kernel's products
-    moved to BLAS. Its Newton steps on a nearly singular S (pivots just above
-    the rank test) take |y| to 1.2e12 by step 10; q + A'y then loses every
-    digit, and the globalised iteration stalls from there at 1e8 times the
-    tolerance. The numpy iteration (16 steps) and session 2's kernel (15)
-    solve it: which side of the rank test these pivots fall is rounding.
-    """
-    return random_problem(45362, 9, 6, load=0.1, fixed=0, infinite=0.0)
-
-
-# Not strict: whether it fails depends on the rounding of the machine's BLAS.
-@pytest.mark.xfail(strict=False, reason="kernel steps on a nearly singular S blow y up")
-def test_kernel_blowup_solves():
-    assert solve(kernel_blowup_problem()).found
-
-
-def test_kernel_blowup_result_is_honest(monkeypatch):
-    problem = kernel_blowup_problem()
-    sol = solve(problem)
-    if sol.found:
-        assert qpsolvers_kkt_rel(sol) <= 1e-9
-    else:
-        assert sol.x is None and sol.extras["status"] == "stalled"
-    from qpsolvers_partition import _newton
-
-    monkeypatch.setattr(_newton, "_lean", None)
-    reference = solve(problem)  # the numpy iteration solves it
-    assert reference.found and qpsolvers_kkt_rel(reference) <= 1e-9

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from problems import qpsolvers_kkt_rel, random_problem, solve
 from test_muscles import as_problem
@@ -35,6 +35,10 @@ def _solve_both(problem, monkeypatch):
     fixed=st.integers(0, 3),
     infinite=st.sampled_from([0.0, 0.3]),
 )
+# Found by the stress profile: with 5 free variables for 6 rows, rounding of
+# the downdates lifted S's last pivot above the rank test; the kernel's y went
+# to 1e12 and the solve ended "stalled". S is now singular by counting.
+@example(seed=45362, n=9, m=6, load=0.1, fixed=0, infinite=0.0)
 def test_kernel_and_numpy_loop_agree(seed, n, m, load, fixed, infinite):
     """Both paths reach the solution, to the accuracy the solver promises.
 
