@@ -348,7 +348,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
     if steps == 0:
         # First step: the KKT solution of the seeded partition (all free when cold).
         S = dual.curv.schur(start.point)
-        reduced = factor_reduced(S)
+        reduced = factor_reduced(S, int(start.point.partition.free.sum()))
         if reduced is None:
             safeguards.append("singular_schur")
             reduced = factor_shifted(S, PROX_MU_START * _top(S))
@@ -378,7 +378,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if res <= 1.0:
             if res > REFINE_ABOVE:
                 if reduced is None or reduced.singular or not np.array_equal(free, factored):
-                    reduced = _refinement_factor(dual.curv.schur(it.point))
+                    reduced = _refinement_factor(dual.curv.schur(it.point), int(free.sum()))
                 refined = _refined(dual, it, reduced, settings, res)
                 if refined is not None:
                     (it, res), k = refined, k + 1
@@ -406,7 +406,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if k == settings.max_iter:
             break
         S = dual.curv.schur(it.point)
-        reduced, factored = factor_reduced(S), free
+        reduced, factored = factor_reduced(S, int(free.sum())), free
         if reduced is not None:
             if prox is not None:  # a nonsingular piece: plain Newton again
                 prox = None
@@ -444,7 +444,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
     return _result("max_iter", dual, it, k, safeguards, residual=res)
 
 
-def _refinement_factor(S):
+def _refinement_factor(S, free_count: int):
     """Factor of S for the refinement step; of S + mu I, mu tiny, when S is singular.
 
     On a singular S (A_F without full row rank) the dual maximisers form a
@@ -454,7 +454,7 @@ def _refinement_factor(S):
     absolute gap went from 8.2e-8 to 1.6e-11 with mu = 1e-6 max S_ii
     (1.5e-10 with 1e-10).
     """
-    return factor_reduced(S) or factor_shifted(S, REFINE_SHIFT * _top(S))
+    return factor_reduced(S, free_count) or factor_shifted(S, REFINE_SHIFT * _top(S))
 
 
 def _refined(dual: DualProblem, it: _Iterate, reduced, settings: Settings, res: float):

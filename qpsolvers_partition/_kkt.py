@@ -109,12 +109,16 @@ class ReducedSystem:
         return cholesky_solve(self.factor, g) if g.size else g.copy()
 
 
-def factor_reduced(S) -> ReducedSystem | None:
+def factor_reduced(S, free_count: int | None = None) -> ReducedSystem | None:
     """Cholesky of S, or None when S is (numerically) singular.
 
     ``S`` is a dense array or a ``_sparse_schur.SparseGram``, which factors
-    itself (sparse L D L', the same singularity test).
+    itself (sparse L D L', the same singularity test). With ``free_count``
+    (the number of free variables) fewer than S's rows, S = A_F ... A_F' is
+    singular by its rank, whatever the pivots the rounding of updated S gives.
     """
+    if free_count is not None and free_count < S.shape[0]:
+        return None
     if not isinstance(S, np.ndarray):
         return S.factor()
     if S.shape[0] == 0:

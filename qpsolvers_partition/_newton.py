@@ -227,7 +227,8 @@ def _newton_direction(schur, free: np.ndarray, g: np.ndarray) -> np.ndarray | No
     """S^-1 g for S = A_F P_FF^-1 A_F', or None when S is numerically singular."""
     S = schur(free)
     top = S.diagonal().max()
-    if not top > 0.0:
+    # Fewer free variables than rows: singular by rank (see _kkt.factor_reduced).
+    if not top > 0.0 or free.sum() < S.shape[0]:
         return None
     factor = cholesky(S)
     if factor is None or factor.diagonal().min() ** 2 <= RANK_TOL * top:
