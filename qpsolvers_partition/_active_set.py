@@ -163,7 +163,7 @@ class DualProblem:
         else:
             self.curv = DenseCurvature(qp.P, qp.lb, qp.ub, self.A)
         # Diagonal P and dense A: the lean Newton loop of ``_newton`` can run first.
-        self.lean = qp.diag is not None and not spa.issparse(A) and qp.m > 0
+        self.lean = _newton.lean_applies(qp)
 
     def evaluate(
         self, y: np.ndarray, warm: Partition | None = None, prox: Proximal | None = None

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kkt import DRIFT_RATIO, RANK_TOL, REBUILD_EVERY, cholesky, cholesky_solve
+from ._kkt import DRIFT_RATIO, REBUILD_EVERY, factor_reduced
 
 try:
     from . import _lean
@@ -92,9 +92,14 @@ class Converged:
     safeguards: list
 
 
+def lean_applies(qp) -> bool:
+    """Whether the lean loop applies: P is diagonal, A dense with rows."""
+    return qp.diag is not None and isinstance(qp.A, np.ndarray) and qp.m > 0
+
+
 def compiled(qp) -> bool:
-    """Whether the compiled loop applies: it is built, P is diagonal, A dense with rows."""
-    return _lean is not None and qp.diag is not None and isinstance(qp.A, np.ndarray) and qp.m > 0
+    """Whether the compiled loop applies: it is built and :func:`lean_applies`."""
+    return _lean is not None and lean_applies(qp)
 
 
 def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
@@ -225,12 +230,5 @@ def _accepted(value, new_value, s0: float, s1: float) -> bool:
 
 def _newton_direction(schur, free: np.ndarray, g: np.ndarray) -> np.ndarray | None:
     """S^-1 g for S = A_F P_FF^-1 A_F', or None when S is numerically singular."""
-    S = schur(free)
-    top = S.diagonal().max()
-    # Fewer free variables than rows: singular by rank (see _kkt.factor_reduced).
-    if not top > 0.0 or free.sum() < S.shape[0]:
-        return None
-    factor = cholesky(S)
-    if factor is None or factor.diagonal().min() ** 2 <= RANK_TOL * top:
-        return None
-    return cholesky_solve(factor, g)
+    reduced = factor_reduced(schur(free), int(free.sum()))
+    return None if reduced is None else reduced.newton_step(g)
