@@ -28,7 +28,31 @@ SHIFT = 10.0
 PEERS = ["osqp", "clarabel", "proxqp", "piqp", "daqp", "highs"]
 
 
-def _child(conn, problem, solver: str, kwargs: dict) -> None:
+def run_in_child(function, args: tuple, seconds: float):
+    """``function(*args)`` in a forked child process, killed after ``seconds``.
+
+    Returns the result; raises TimeoutError when the child is killed, and
+    EOFError when it died without a result (a crash of the solver).
+    """
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_send_result, args=(child, function, args))
+    proc.start()
+    child.close()
+    try:
+        if not parent.poll(seconds):
+            raise TimeoutError
+        return parent.recv()
+    finally:
+        proc.kill()
+        proc.join()
+
+
+def _send_result(conn, function, args: tuple) -> None:
+    conn.send(function(*args))
+
+
+def _solve(problem, solver: str, kwargs: dict) -> tuple:
     warnings.simplefilter("ignore")
     try:
         start = time.perf_counter()
@@ -39,26 +63,21 @@ def _child(conn, problem, solver: str, kwargs: dict) -> None:
         else:
             residuals = (np.inf, np.inf, np.inf)
         status = str(sol.extras.get("status", "found" if sol.found else "not found"))
-        conn.send((elapsed, bool(sol.found), residuals, status))
+        return elapsed, bool(sol.found), residuals, status
     except Exception as exc:  # a crash is a failure, reported by name
-        conn.send((np.inf, False, (np.inf,) * 3, f"{type(exc).__name__}: {exc}"[:80]))
+        return np.inf, False, (np.inf,) * 3, f"{type(exc).__name__}: {exc}"[:80]
 
 
 def run_one(problem, solver: str, time_limit: float) -> dict:
     """Solve in a child process; returns time, success and residuals."""
     label = DEFAULT if solver == "partition" else HIGH
     kwargs = settings_for(solver, label, time_limit)
-    ctx = mp.get_context("fork")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(child, prepare(problem, solver), solver, kwargs))
-    proc.start()
-    child.close()
-    if parent.poll(time_limit + 1.0):
-        elapsed, found, residuals, status = parent.recv()
-    else:
+    try:
+        elapsed, found, residuals, status = run_in_child(
+            _solve, (prepare(problem, solver), solver, kwargs), time_limit + 1.0
+        )
+    except TimeoutError:
         elapsed, found, residuals, status = np.inf, False, (np.inf,) * 3, "time limit"
-    proc.kill()
-    proc.join()
     success = found and max(residuals) <= TOLERANCE and elapsed <= time_limit
     return dict(time=elapsed, success=success, residuals=residuals, status=status)
 

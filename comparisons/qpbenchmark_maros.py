@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import multiprocessing as mp
 import sys
 import time
 from collections.abc import Iterator
@@ -70,6 +69,8 @@ except ImportError:
     raise ImportError(INSTALL_HINT) from None
 
 import qpsolvers_partition  # noqa: E402  (registers "partition" with qpsolvers)
+
+from .maros_benchmark import run_in_child  # noqa: E402
 
 PARTITION = qpsolvers_partition.NAME
 DATA_DIR = Path(__file__).resolve().parent / "data" / "maros"
@@ -284,9 +285,9 @@ class MarosMeszaros(qpbenchmark.TestSet):
                 yield problem.to_dense() if self.dense else problem
 
 
-def _solve_in_child(conn, problem, solver: str, kwargs: dict) -> None:
+def _timed_solve(problem, solver: str, kwargs: dict) -> tuple:
     solution, runtime = time_solve_problem(problem, solver, **kwargs)
-    conn.send((runtime, solution.found, solution.x, solution.y, solution.z, solution.z_box))
+    return runtime, solution.found, solution.x, solution.y, solution.z, solution.z_box
 
 
 def hard_limited_solve(seconds: float):
@@ -298,18 +299,11 @@ def hard_limited_solve(seconds: float):
     """
 
     def solve(problem, solver: str, **kwargs):
-        ctx = mp.get_context("fork")
-        parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_solve_in_child, args=(child, problem, solver, kwargs))
         start = time.perf_counter()
-        proc.start()
-        child.close()
         solution = qpsolvers.Solution(problem)
         try:
-            if not parent.poll(seconds):
-                raise TimeoutError
             runtime, solution.found, solution.x, solution.y, solution.z, solution.z_box = (
-                parent.recv()
+                run_in_child(_timed_solve, (problem, solver, kwargs), seconds)
             )
         except (TimeoutError, EOFError):  # killed here, or the solver crashed
             runtime = time.perf_counter() - start
@@ -320,9 +314,6 @@ def hard_limited_solve(seconds: float):
                 runtime,
                 seconds,
             )
-        finally:
-            proc.kill()
-            proc.join()
         return solution, runtime
 
     return solve
