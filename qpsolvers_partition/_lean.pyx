@@ -226,14 +226,17 @@ cdef int _cholesky(double[:, ::1] L) noexcept nogil:
     return info
 
 
-cdef int _factor(double[:, ::1] S, double[:, ::1] L) noexcept nogil:
-    """Cholesky of S into L; 1 when S is numerically singular (A_F lost rank)."""
+cdef int _factor(double[:, ::1] S, double[:, ::1] L, int n_free) noexcept nogil:
+    """Cholesky of S into L; 1 when S is numerically singular (A_F lost rank).
+
+    With fewer free variables (``n_free``) than rows S is singular whatever
+    its computed pivots, which the rounding of downdates (up to eps times
+    their mass, 1e6 times S) can lift above the rank test (measured: a
+    9 x 6 problem whose y then went to 1e12); ``_kkt.factor_reduced``.
+    """
     cdef int m = <int>S.shape[0], i
-    cdef double top = 0.0, low
-    for i in range(m):
-        if S[i, i] > top:
-            top = S[i, i]
-    if not top > 0.0:
+    cdef double top = _top(S), low
+    if n_free < m or not top > 0.0:
         return 1
     memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
     if _cholesky(L) != 0:
@@ -549,7 +552,7 @@ def newton_loop(
         k = 1
         # The first step: the seeded partition's KKT point (regularised when
         # its S is singular, like _active_set's first step).
-        if n_free < m or _factor(S, L) != 0:
+        if _factor(S, L, n_free) != 0:
             singular = True
             _factor_shifted(S, L, prox_start * _scale_of(S))
         _solve(L, g, step)
@@ -700,11 +703,7 @@ def newton_loop(
                     updates = 0
                     mass = 0.0
                 memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
-            # Fewer free variables than rows: S is singular whatever its
-            # computed pivots, which the rounding of downdates (up to eps
-            # times their mass, 1e6 times S) can lift above the rank test
-            # (measured: a 9 x 6 problem whose y then went to 1e12).
-            if n_free >= m and _factor(S, L) == 0:
+            if _factor(S, L, n_free) == 0:
                 if prox:
                     # A nonsingular piece: plain Newton again, on d itself.
                     obj += _penalty(y, anchor, mu)
