@@ -136,16 +136,21 @@ def factor_shifted(S, mu: float) -> ReducedSystem:
 
     ``S`` is a dense array or a ``_sparse_schur.SparseGram`` (sparse L D L').
     """
-    if not isinstance(S, np.ndarray):
-        return S.shifted(mu)
     top = max(float(S.diagonal().max(initial=0.0)), np.finfo(float).tiny)
     mu = max(mu, RANK_TOL * top)
-    eye = np.eye(S.shape[0])
     while True:
-        factor = cholesky(S + mu * eye)
-        if factor is not None:
-            return ReducedSystem(factor, mu)
+        reduced = _factor_plus(S, mu)
+        if reduced is not None:
+            return reduced
         mu *= 10.0
+
+
+def _factor_plus(S, mu: float):
+    """The factor of S + mu I (dense or sparse, as S), or None when it fails."""
+    if not isinstance(S, np.ndarray):
+        return S.shifted(mu)
+    factor = cholesky(S + mu * np.eye(S.shape[0]))
+    return None if factor is None else ReducedSystem(factor, mu)
 
 
 def partition_system(diag, P, q: np.ndarray, A, b: np.ndarray, x: np.ndarray, free: np.ndarray):

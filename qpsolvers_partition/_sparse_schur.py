@@ -120,16 +120,10 @@ class SparseGram:
         lu = ldl(self.matrix, RANK_TOL * top)
         return None if lu is None else SparseReducedSystem(lu, self.order)
 
-    def shifted(self, mu: float) -> SparseReducedSystem:
-        """L D L' of S + mu I, with mu raised until rounding in S cannot defeat it."""
-        top = max(float(self.diagonal().max(initial=0.0)), np.finfo(float).tiny)
-        mu = max(mu, RANK_TOL * top)
-        eye = spa.eye(self.shape[0], format="csc")
-        while True:
-            lu = ldl(spa.csc_matrix(self.matrix + mu * eye), 0.0)
-            if lu is not None:
-                return SparseReducedSystem(lu, self.order, mu)
-            mu *= 10.0
+    def shifted(self, mu: float) -> SparseReducedSystem | None:
+        """L D L' of S + mu I, or None when it fails (``_kkt.factor_shifted`` raises mu)."""
+        lu = ldl(spa.csc_matrix(self.matrix + mu * spa.eye(self.shape[0], format="csc")), 0.0)
+        return None if lu is None else SparseReducedSystem(lu, self.order, mu)
 
 
 def sparse_gram(plan: SparseGramPlan, w: np.ndarray) -> SparseGram:
