@@ -170,9 +170,9 @@ def partition_system(diag, P, q: np.ndarray, A, b: np.ndarray, x: np.ndarray, fr
 # Largest augmented system solved densely by least squares when it is singular.
 LSTSQ_MAX = 3000
 # Regularisation of the refined solve (relative to max |K|), its steps, and
-# the residual (relative to the largest term) at which it stops.
+# the residual (relative to the largest term) it must reach.
 REFINE_EPS = 1e-8
-REFINE_STEPS = 20
+REFINE_STEPS = 50
 REFINE_TOL = 1e-14
 
 
@@ -248,21 +248,27 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     except RuntimeError:
         return None
     rhs = np.concatenate([top, bottom])
-    sol, best, best_error = start.copy(), None, np.inf
+    sol, best, best_error = start.copy(), None, (np.inf, np.inf)
     for _ in range(REFINE_STEPS):
         residual = rhs - K @ sol
-        size = max(1.0, float((absK @ np.abs(sol) + np.abs(rhs)).max(initial=0.0)))
-        error = float(np.abs(residual).max(initial=0.0)) / size
-        # Past REFINE_TOL, refine on to the rounding floor: the duality gap
-        # of the answer sums terms far larger than the residual.
-        if error > 0.5 * best_error and best_error <= REFINE_TOL:
+        error_rows = np.abs(residual)
+        size = absK @ np.abs(sol) + np.abs(rhs)
+        normwise = float(error_rows.max(initial=0.0)) / max(1.0, float(size.max(initial=0.0)))
+        # Past REFINE_TOL (normwise), refine on while the rows' own errors
+        # fall: a row of small terms (A x = b beside a large P x) reaches its
+        # rounding floor only then, and the duality gap multiplies its
+        # residual by y. Near a singular system each step gains little (0.6
+        # seen), hence the 0.9 and the many steps.
+        rowwise = float((error_rows / np.maximum(size, np.finfo(float).tiny)).max(initial=0.0))
+        error = (normwise if normwise > REFINE_TOL else 0.0, rowwise)
+        if best_error[0] == 0.0 and error[1] > 0.9 * best_error[1]:
             break
         if error < best_error:
             best, best_error = sol, error
         sol = sol + lu.solve(residual)
         if not np.isfinite(sol).all():
             break
-    if best is None or best_error > REFINE_TOL:
+    if best is None or best_error[0] > 0.0:
         return None
     return best[:k], best[k:]
 

@@ -206,3 +206,16 @@ def test_refinement_step_reaches_the_absolute_gap_of_qpbenchmark(name):
     sol = qpsolvers.solve_problem(bp.problem, solver="partition")
     assert sol.found
     assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def test_polish_refines_each_row_to_its_rounding_floor():
+    # CVXQP3_S's polished systems are singular (A_F rank-deficient at a
+    # degenerate vertex) with rows of ~1e0 terms beside ~1e3 ones. Refined
+    # to the largest term only, its primal residual stayed at 1.2e-12 and,
+    # times |y| ~ 1e3, gave an absolute gap of 1.4e-9 (and 586 iterations:
+    # earlier polishes fell short of tol).
+    (bp,) = maros.load(max_n=100_000, names={"CVXQP3_S"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert sol.primal_residual() <= 1e-13
+    assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
