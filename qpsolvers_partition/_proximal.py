@@ -48,6 +48,7 @@ import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
 from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
+from ._alm import solve_alm
 from ._box import Partition
 from ._kkt import (
     SPARSE_MIN_ROWS,
@@ -131,6 +132,10 @@ def solve_proximal(
         seeded = _polish_seed(qp, anchor, seed, settings)
         if seeded is not None:
             return seeded, {"proximal_iterations": 0, "rho": 0.0}
+    if qp.diag is None:
+        found = solve_alm(qp, settings, anchor, _polish, _residual)
+        if found is not None:
+            return found, {"proximal_iterations": 0, "rho": 0.0}
     work, lift = working_form(qp)
     seed, anchor = lift.seed(seed), lift.point(anchor)
     y_anchor = np.zeros(qp.m)

@@ -1,0 +1,268 @@
+"""Proximal augmented Lagrangian with semismooth Newton steps, for a non-diagonal P.
+
+The method of QPALM (Hermans, Themelis and Patrinos, "QPALM: A Newton-type
+Proximal Augmented Lagrangian Method for Quadratic Programs", 58th IEEE CDC,
+2019), without its factorisation updates and penalty rules, here for
+a convex P and the rows Ax = b, lb <= x <= ub. Each outer iteration minimises
+over x, without constraints,
+
+    phi(x) = 1/2 x'Px + q'x + rho/2 |x - x_k|^2
+             + sigma/2 |Ax - b + y_k/sigma|^2 + tau/2 dist(x + z_k/tau, box)^2,
+
+a convex piecewise quadratic that is once differentiable. Its semismooth
+Newton step solves the sparse quasi-definite system
+
+    [[P + rho I + tau D_J, A'], [A, -I/sigma]] [d; u] = [-grad phi; 0]
+
+(D_J: the bounds whose shifted point x + z_k/tau lies outside the box), and
+an exact line search along d finds the root of the piecewise linear, monotone
+derivative of phi. The multipliers are then y = y_k + sigma(Ax - b) and
+z = tau (w - clip(w)), w = x + z_k/tau: z_box in qpsolvers' sign convention.
+
+The iteration runs on the Ruiz-equilibrated problem (D P D, E A D); the
+polish and the acceptance test on the original one.
+
+Unlike the dual partitioning iteration on a lifted problem (``_proximal``),
+nothing here densifies P: a step costs one sparse LU of an (n + m) matrix with
+the nonzeros of P and A. It is a first attempt only: its answer is the exact
+KKT solution of the partition it identifies (``_proximal._polish``), accepted
+only when the original problem's relative residuals meet ``Settings.tol``.
+When it does not get there (its Newton steps stop converging twice in a row,
+or the residual stops halving), the caller falls back to the proximal
+partitioning loop, which also gives the infeasibility certificates. Measured
+on the Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.5 s (the
+lifted loop did not finish in 10 s), GOULDQP3 0.2 s (4 s), CVXQP*_S 2-20x
+faster; on LP-like problems (QGROW*, QBANDM: most rows of P zero) its
+Newton steps cross one bound at a time and it gives up, at a cost of 0.3-1 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.sparse as spa
+import scipy.sparse.linalg as spla
+
+from ._active_set import Result, Settings
+from ._box import Partition
+
+# Penalties relative to the largest diagonal entry of P: the bound penalty
+# tau and the row penalty sigma start at SIGMA_START and grow by
+# SIGMA_GROWTH while a residual does not shrink by SIGMA_CONTRACTION, up to
+# SIGMA_MAX; the proximal weight rho stays at RHO (it only makes the Newton
+# systems nonsingular where P is).
+SIGMA_START = 1e2
+SIGMA_GROWTH = 10.0
+SIGMA_CONTRACTION = 0.25
+SIGMA_MAX = 1e8
+RHO = 1e-8
+MAX_OUTER = 60
+MAX_NEWTON = 40
+MAX_UNCONVERGED = 2
+# Inner tolerance on |grad phi| relative to the largest gradient term: starts
+# at INNER_START and shrinks with the outer residual.
+INNER_START = 1e-2
+INNER_FLOOR = 1e-9
+# Outer iterations without halving the best residual before giving up.
+STALL_ITERATIONS = 5
+# A polished point this close to rounding (relative KKT residual) is taken at
+# once; one within tol only after EXTRA_ITERATIONS more tries.
+EXACT = 1e-14
+EXTRA_ITERATIONS = 3
+
+
+def solve_alm(qp, settings: Settings, x0: np.ndarray, polish, residual) -> Result | None:
+    """The exact solution found by the augmented Lagrangian iteration, or None.
+
+    Parameters
+    ----------
+    qp :
+        Validated problem with a non-diagonal P (``qp.P``).
+    settings :
+        Solver settings (``tol``).
+    x0 :
+        Starting point (clipped to the box).
+    polish, residual :
+        ``_proximal._polish`` and ``_proximal._residual``: the exact KKT
+        solve on a partition and the acceptance test.
+    """
+    P, A, D, E = _equilibrated(spa.csc_matrix(qp.P), spa.csc_matrix(qp.A))
+    n, m = qp.n, qp.m
+    original = qp
+    qp = dataclasses.replace(qp, P=None, q=D * qp.q, A=A, b=E * qp.b, lb=qp.lb / D, ub=qp.ub / D)
+    scale = max(float(np.abs(P.diagonal()).max(initial=0.0)), 1.0)
+    sigma = np.full(m, SIGMA_START * scale)
+    tau = SIGMA_START * scale
+    rho = RHO * scale
+    x = np.clip(x0 / D, qp.lb, qp.ub)
+    y, z = np.zeros(m), np.zeros(n)
+    previous_rows = np.full(m, np.inf)
+    previous_bounds = np.inf
+    accepted, accepted_at = None, 0
+    newton = 0
+    inner_tol = INNER_START
+    best, stalls, unconverged = np.inf, 0, 0
+    for k in range(1, MAX_OUTER + 1):
+        x, steps = _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol)
+        if x is None:
+            return None
+        newton += steps
+        # Semismooth Newton that does not converge (LP-like rows of P, steps
+        # that cross one bound at a time) is better left to the fallback.
+        unconverged = unconverged + 1 if steps == MAX_NEWTON else 0
+        if unconverged >= MAX_UNCONVERGED:
+            break
+        rows = A @ x - qp.b
+        w = x + z / tau
+        y = y + sigma * rows
+        z = tau * (w - np.clip(w, qp.lb, qp.ub))
+        new_part = Partition(z < 0.0, z > 0.0)
+        x_orig, y_orig = D * x, E * y
+        res = residual(original, x_orig, y_orig, new_part)
+        polished = polish(original, x_orig, new_part, y_orig)
+        if polished is not None:
+            pres = residual(original, *polished, new_part)
+            if pres <= settings.tol and (accepted is None or pres < accepted[0]):
+                accepted = (pres, *polished, new_part)
+        # A polish within tol but above rounding (a slightly wrong partition
+        # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
+        # the exact partition a few iterations later.
+        if accepted is not None and (accepted[0] <= EXACT or k >= accepted_at + EXTRA_ITERATIONS):
+            return _found(accepted, newton)
+        if accepted is not None and accepted_at == 0:
+            accepted_at = k
+        if settings.verbose:
+            print(f"alm {k}: res {res:.1e} newton {steps} sigma {sigma.max():.1e} tau {tau:.1e}")
+        # Rows (and bounds) that did not contract get a larger penalty.
+        slow = np.abs(rows) > SIGMA_CONTRACTION * previous_rows
+        sigma = np.where(slow, np.minimum(sigma * SIGMA_GROWTH, SIGMA_MAX * scale), sigma)
+        bounds = float(np.abs(w - np.clip(w, qp.lb, qp.ub)).max(initial=0.0))
+        if bounds > SIGMA_CONTRACTION * previous_bounds:
+            tau = min(tau * SIGMA_GROWTH, SIGMA_MAX * scale)
+        previous_rows, previous_bounds = np.abs(rows), bounds
+        # The polish, not the inner solve, gives the digits: past INNER_FLOOR
+        # a semismooth Newton step at a large penalty only meets rounding.
+        inner_tol = max(min(inner_tol, 0.1 * res), INNER_FLOOR)
+        best, stalls = (res, 0) if res < 0.5 * best else (best, stalls + 1)
+        if stalls >= STALL_ITERATIONS:
+            break
+    return None if accepted is None else _found(accepted, newton)
+
+
+def _found(accepted: tuple, newton: int) -> Result:
+    pres, x, y, part = accepted
+    return Result("optimal", x, y, newton, part, ["alm", "exact_polish"], residual=pres)
+
+
+def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol):
+    """Semismooth Newton with exact line search on phi; (x, Newton steps) or (None, steps)."""
+    anchor = x.copy()
+    for step in range(MAX_NEWTON):
+        rows = A @ x - qp.b
+        w = x + z / tau
+        outside = tau * (w - np.clip(w, qp.lb, qp.ub))
+        Px = P @ x
+        ATy = A.T @ (y + sigma * rows)
+        grad = Px + qp.q + rho * (x - anchor) + ATy + outside
+        size = max(1.0, *(float(np.abs(v).max(initial=0.0)) for v in (Px, qp.q, ATy, outside)))
+        if float(np.abs(grad).max(initial=0.0)) <= inner_tol * size:
+            return x, step
+        active = (w < qp.lb) | (w > qp.ub)
+        d = _newton_direction(P, A, rho + tau * active, sigma, grad)
+        if d is None or not np.isfinite(d).all():
+            return None, step
+        t = _exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad)
+        x = x + t * d
+    return x, MAX_NEWTON
+
+
+def _newton_direction(P, A, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
+    """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0]."""
+    n, m = grad.shape[0], sigma.shape[0]
+    K = spa.bmat([[P + spa.diags(shift), A.T], [A, spa.diags(-1.0 / sigma)]], format="csc")
+    try:
+        # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
+        lu = spla.splu(
+            K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
+        sol = lu.solve(np.concatenate([-grad, np.zeros(m)]))
+    except RuntimeError:  # exactly singular
+        return None
+    return sol[:n]
+
+
+def _exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad) -> float:
+    """The minimiser t > 0 of phi(x + t d): the root of its monotone, piecewise linear slope.
+
+    The smooth part contributes grad_s'd + t d'(P + rho I + A' sigma A)d; a
+    bound contributes tau d_i (w_i + t d_i - clip(w_i + t d_i)), which changes
+    slope where w_i + t d_i crosses lb_i or ub_i.
+    """
+    Ad = A @ d
+    w = x + z / tau
+    outside = tau * (w - np.clip(w, qp.lb, qp.ub))
+    const = float(grad @ d - outside @ d)
+    slope = float(d @ (P @ d) + rho * (d @ d) + Ad @ (sigma * Ad))
+    # Bound terms active at t = 0+.
+    low_now = (w < qp.lb) | ((w == qp.lb) & (d < 0))
+    up_now = (w > qp.ub) | ((w == qp.ub) & (d > 0))
+    now = low_now | up_now
+    bound_now = np.where(low_now, qp.lb, qp.ub)
+    const += float(tau * (d[now] @ (w[now] - bound_now[now])))
+    slope += float(tau * (d[now] @ d[now]))
+    # Events: a bound term starts (+) or stops (-) at t = (bound - w)/d.
+    times, dconst, dslope = [], [], []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for bound, entering in ((qp.lb, d < 0), (qp.ub, d > 0)):
+            t = (bound - w) / d
+            ok = np.isfinite(t) & (t > 0) & (d != 0)
+            sign = np.where(entering, 1.0, -1.0)[ok]
+            times.append(t[ok])
+            dconst.append(sign * tau * d[ok] * (w[ok] - bound[ok]))
+            dslope.append(sign * tau * d[ok] ** 2)
+    times = np.concatenate(times)
+    if times.size == 0:
+        return -const / slope
+    order = np.argsort(times)
+    times = times[order]
+    consts = const + np.concatenate([[0.0], np.cumsum(np.concatenate(dconst)[order])])
+    slopes = slope + np.concatenate([[0.0], np.cumsum(np.concatenate(dslope)[order])])
+    # Slope of phi just before each event, with the state before it.
+    before = consts[:-1] + slopes[:-1] * times
+    hit = np.flatnonzero(before >= 0.0)
+    j = int(hit[0]) if hit.size else times.size
+    if slopes[j] > 0.0:
+        return float(-consts[j] / slopes[j])
+    return float(times[min(j, times.size - 1)])
+
+
+RUIZ_STEPS = 10
+
+
+def _equilibrated(P, A):
+    """Ruiz equilibration of [[P, A'], [A, 0]]: (D P D, E A D, D, E).
+
+    Rows and columns of the scaled matrix have max-norms near 1: QGROW's x
+    reaches 1e6, and unscaled its semismooth Newton steps crossed one bound
+    at a time.
+    """
+    n, m = P.shape[0], A.shape[0]
+    D, E = np.ones(n), np.ones(m)
+    for _ in range(RUIZ_STEPS):
+        Ps = spa.diags(D) @ P @ spa.diags(D)
+        As = spa.diags(E) @ A @ spa.diags(D)
+        cols = np.maximum(_column_max(Ps), _column_max(As))
+        rows = _column_max(As.T)
+        D /= np.sqrt(np.where(cols > 0.0, cols, 1.0))
+        E /= np.sqrt(np.where(rows > 0.0, rows, 1.0))
+    Ps = spa.csc_matrix(spa.diags(D) @ P @ spa.diags(D))
+    As = spa.csc_matrix(spa.diags(E) @ A @ spa.diags(D))
+    return Ps, As, D, E
+
+
+def _column_max(M) -> np.ndarray:
+    """max |M_ij| over i for each column j (0 for an empty column, or no rows)."""
+    if M.shape[0] == 0:
+        return np.zeros(M.shape[1])
+    return abs(M).max(axis=0).toarray().ravel()

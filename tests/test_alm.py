@@ -1,0 +1,77 @@
+"""The augmented Lagrangian first attempt for a non-diagonal P (``_alm``)."""
+
+import dataclasses
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as spa
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize_scalar
+
+import qpsolvers_partition  # noqa: F401 - registers "partition"
+from comparisons.corpora import maros
+from qpsolvers_partition import _alm
+
+
+def _phi(qp, P, A, x, y, z, sigma, tau, rho, anchor):
+    w = x + z / tau
+    shifted = A @ x - qp.b + y / sigma
+    return (
+        0.5 * x @ (P @ x)
+        + qp.q @ x
+        + 0.5 * rho * np.sum((x - anchor) ** 2)
+        + 0.5 * np.sum(sigma * shifted**2)
+        + 0.5 * tau * np.sum((w - np.clip(w, qp.lb, qp.ub)) ** 2)
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 12), m=st.integers(0, 5))
+def test_exact_step_minimises_phi_along_the_direction(seed, n, m):
+    rng = np.random.default_rng(seed)
+    L = rng.standard_normal((n, max(1, n // 2)))
+    P = spa.csc_matrix(L @ L.T)
+    A = spa.csc_matrix(rng.standard_normal((m, n)))
+    lb = np.where(rng.random(n) < 0.2, -np.inf, -rng.random(n))
+    ub = np.where(rng.random(n) < 0.2, np.inf, rng.random(n))
+    qp = dataclasses.make_dataclass("QP", ["q", "b", "lb", "ub"])(
+        rng.standard_normal(n), rng.standard_normal(m), lb, ub
+    )
+    x, anchor = rng.standard_normal(n), rng.standard_normal(n)
+    y, z = rng.standard_normal(m), rng.standard_normal(n)
+    sigma, tau, rho = 10.0 ** rng.uniform(-1, 3, m), 10.0 ** rng.uniform(-1, 3), 1e-3
+    d = rng.standard_normal(n)
+    h = 1e-7
+    grad = np.array(
+        [
+            (
+                _phi(qp, P, A, x + h * e, y, z, sigma, tau, rho, anchor)
+                - _phi(qp, P, A, x - h * e, y, z, sigma, tau, rho, anchor)
+            )
+            / (2 * h)
+            for e in np.eye(n)
+        ]
+    )
+    d = -d if grad @ d > 0 else d  # the Newton direction is one of descent
+    t = _alm._exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad)
+
+    def along(s):
+        return _phi(qp, P, A, x + s * d, y, z, sigma, tau, rho, anchor)
+
+    assert t >= 0.0
+    best = minimize_scalar(along, bounds=(0.0, 10 * (1 + t)), method="bounded")
+    scale = 1.0 + abs(along(0.0))
+    assert along(t) <= best.fun + 1e-6 * scale
+
+
+def test_a_sparse_semidefinite_problem_is_solved_without_densifying_its_lift():
+    # CVXQP2_M: P semidefinite with 6968 nonzeros in 1000 x 1000. The lifted
+    # partitioning loop built a dense 1250-row Schur complement per dual step
+    # and did not finish in 10 s; the augmented Lagrangian's sparse Newton
+    # steps and the exact polish of the partition they identify take 0.5 s.
+    (bp,) = maros.load(max_n=100_000, names={"CVXQP2_M"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert "alm" in sol.extras["safeguards"]
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
