@@ -25,7 +25,7 @@ polish and the acceptance test on the original one.
 Unlike the dual partitioning iteration on a lifted problem (``_proximal``),
 nothing here densifies P: a step costs one sparse LU of an (n + m) matrix with
 the nonzeros of P and A. It is a first attempt only: its answer is the exact
-KKT solution of the partition it identifies (``_proximal._polish``), accepted
+KKT solution of the partition it identifies (``_polish.polish``), accepted
 only when the original problem's relative residuals meet ``Settings.tol``.
 When it does not get there (its Newton steps stop converging twice in a row,
 or the residual stops halving), the caller falls back to the proximal
@@ -46,6 +46,8 @@ import scipy.sparse.linalg as spla
 
 from ._active_set import Result, Settings
 from ._box import Partition
+from ._polish import polish
+from ._residuals import partition_residual
 
 # Penalties relative to the largest diagonal entry of P: the bound penalty
 # tau and the row penalty sigma start at SIGMA_START and grow by
@@ -72,7 +74,7 @@ EXACT = 1e-14
 EXTRA_ITERATIONS = 3
 
 
-def solve_alm(qp, settings: Settings, x0: np.ndarray, polish, residual) -> Result | None:
+def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     """The exact solution found by the augmented Lagrangian iteration, or None.
 
     Parameters
@@ -83,9 +85,6 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray, polish, residual) -> Resul
         Solver settings (``tol``).
     x0 :
         Starting point (clipped to the box).
-    polish, residual :
-        ``_proximal._polish`` and ``_proximal._residual``: the exact KKT
-        solve on a partition and the acceptance test.
     """
     P, A, D, E = _equilibrated(spa.csc_matrix(qp.P), spa.csc_matrix(qp.A))
     n, m = qp.n, qp.m
@@ -119,10 +118,10 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray, polish, residual) -> Resul
         z = tau * (w - np.clip(w, qp.lb, qp.ub))
         new_part = Partition(z < 0.0, z > 0.0)
         x_orig, y_orig = D * x, E * y
-        res = residual(original, x_orig, y_orig, new_part)
+        res = partition_residual(original, x_orig, y_orig, new_part)
         polished = polish(original, x_orig, new_part, y_orig)
         if polished is not None:
-            pres = residual(original, *polished, new_part)
+            pres = partition_residual(original, *polished, new_part)
             if pres <= settings.tol and (accepted is None or pres < accepted[0]):
                 accepted = (pres, *polished, new_part)
         # A polish within tol but above rounding (a slightly wrong partition

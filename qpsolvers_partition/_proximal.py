@@ -21,14 +21,15 @@ m + rank(L) rows, instead of a Cholesky of P_FF at every block pivot. Each
 subproblem is solved only to a fraction of the outer residual (an inexact
 proximal method), warm-started from the previous partition.
 
-What makes the final answer exact is the *polish*: the KKT system of the
-original problem on an identified partition, solved nearest the iterate
+What makes the final answer exact is the *polish* (``_polish.py``): the KKT
+system of the original problem on an identified partition, solved nearest the iterate
 (regularised iterative refinement, so that where x or y is not unique on the
 partition the iterate's components are kept). It is tried once the partition
 repeats, on the partition with near-bound variables snapped to their bound
 once the residual is small, and on the converged iterate. Whatever produced
 it, a point is returned only if the original problem's relative KKT
-residuals (``_residuals.kkt_point`` plus the signs of z) are below
+residuals (``_residuals.partition_residual``: ``kkt_point`` plus the signs
+of z) are below
 ``Settings.tol``.
 
 A problem that is unbounded below shows as iterates moving by a constant step
@@ -44,21 +45,12 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse as spa
-import scipy.sparse.linalg as spla
-from scipy.linalg import lapack
 
 from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
 from ._alm import solve_alm
 from ._box import Partition
-from ._kkt import (
-    SPARSE_MIN_ROWS,
-    clip_to_box,
-    partition_system,
-    refined_solve,
-    solve_augmented,
-    weighted_gram,
-)
-from ._residuals import kkt_point
+from ._polish import polish
+from ._residuals import partition_residual
 from ._validation import SINGULAR_TOL, BoxQP
 
 # rho relative to the largest curvature of the working form (max P_ii for a
@@ -94,8 +86,6 @@ INNER_MAX = 1e-6
 # distance to a bound (relative to max |x|) that counts as at the bound.
 POLISH_BELOW = 1e-6
 NEAR_BOUND = 1e-9
-# Residual of a row, relative to the largest row term, that rounding explains.
-ROW_ROUNDING = 1e-12
 # Proximal weight of the multipliers relative to rho.
 DELTA = 1.0
 # Above this many entries the lifted rows of a dense P are built sparse.
@@ -133,7 +123,7 @@ def solve_proximal(
         if seeded is not None:
             return seeded, {"proximal_iterations": 0, "rho": 0.0}
     if qp.diag is None:
-        found = solve_alm(qp, settings, anchor, _polish, _residual)
+        found = solve_alm(qp, settings, anchor)
         if found is not None:
             return found, {"proximal_iterations": 0, "rho": 0.0}
     work, lift = working_form(qp)
@@ -166,7 +156,7 @@ def solve_proximal(
             continue
         x, y, new_part = sub.x, sub.y, sub.partition
         point = lift.back(x, y, new_part)
-        res = _residual(qp, *point)
+        res = partition_residual(qp, *point)
         # While rho can still decrease, a flat residual is the iterates still
         # travelling (an LP-like variable crosses its box in steps of its
         # reduced cost over rho): only at the floor is it rounding.
@@ -177,10 +167,10 @@ def solve_proximal(
         repeated = part is not None and np.array_equal(new_part.free, part.free)
         converged = res <= settings.tol
         for candidate in _polish_partitions(qp, point[0], point[2], repeated or converged, res):
-            polished = _polish(qp, point[0], candidate, point[1])
+            polished = polish(qp, point[0], candidate, point[1])
             if polished is not None:
                 px, py = polished
-                pres = _residual(qp, px, py, candidate)
+                pres = partition_residual(qp, px, py, candidate)
                 # A converged iterate is exact only to tol: its polish, when
                 # better, is exact to rounding.
                 if pres <= settings.tol and pres < res:
@@ -218,17 +208,15 @@ def solve_proximal(
     return Result(status, None, None, inner, None, sorted(safeguards), residual=residual), info
 
 
-def _polish_seed(
-    qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings
-) -> Result | None:
+def _polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) -> Result | None:
     """The exact KKT solution on the seeded partition, if it meets ``tol``."""
     part = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
-    polished = _polish(qp, x, part)
+    polished = polish(qp, x, part)
     if polished is None:
         return None
     px, py = polished
-    res = _residual(qp, px, py, part)
+    res = partition_residual(qp, px, py, part)
     if res > settings.tol:
         return None
     return _done(px, py, part, 0, 0, {"exact_polish"}, res)
@@ -444,137 +432,6 @@ def _shifted(qp: BoxQP, rho: float, anchor: np.ndarray) -> BoxQP:
     P = qp.P.copy()
     P[np.diag_indices_from(P)] += rho
     return dataclasses.replace(qp, P=P, q=q, singular=False)
-
-
-def _residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition) -> float:
-    """Largest relative KKT residual of the original problem at (x, y).
-
-    Adds the sign condition of the bound multipliers, which qpsolvers'
-    duality gap cannot see when the other bound is infinite.
-    """
-    z_box, kkt = kkt_point(qp, x, y, ~part.free)
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
-    dual_scale = max(
-        1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, qp.A.T @ y, z_box))
-    )
-    movable = qp.lb < qp.ub
-    wrong = np.where(part.lower & movable, np.maximum(z_box, 0.0), 0.0) + np.where(
-        part.upper & movable, np.maximum(-z_box, 0.0), 0.0
-    )
-    sign = float(np.max(wrong, initial=0.0)) / dual_scale
-    return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
-
-
-def _polish(
-    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None
-) -> tuple | None:
-    """KKT solution of the original problem on a partition, or None.
-
-    Solves [[P_FF, A_F'], [A_F, 0]] [x_F; y] = [-q_F - P_FB x_B; b - A_B x_B].
-    A row with no free variable (common at a degenerate vertex) makes that
-    system singular; it is left out when x_B already satisfies it to
-    rounding, and its multiplier is kept from ``y`` (the iterate's). None
-    when the system is singular otherwise (the solution is not unique on the
-    partition) or its answer leaves the box.
-    """
-    free = part.free
-    if not free.any():
-        return None
-    x = x.copy()
-    x[~free] = np.where(part.lower, qp.lb, qp.ub)[~free]
-    A, b = qp.A, qp.b
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
-    live = np.asarray(absA[:, free].sum(axis=1)).ravel() > 0.0
-    if not live.all():
-        if y is None:
-            return None
-        # Measured like the final primal residual: against the largest row term.
-        dead = ~live
-        size = max(1.0, float((absA @ np.abs(x) + np.abs(b)).max(initial=0.0)))
-        if (np.abs(A[dead] @ x - b[dead]) > ROW_ROUNDING * size).any():
-            return None
-        A, b = A[live], b[live]
-    blocks = partition_system(qp.diag, qp.P, qp.q, A, b, x, free)
-    solved = None
-    if y is not None:
-        # Nearest the iterate first: where y is not unique on the partition
-        # (degenerate vertex), a least-squares y can flip the signs of z.
-        start = np.concatenate([x[free], y[live] if not live.all() else y])
-        solved = refined_solve(*blocks, start)
-    # Without an iterate, or for a diagonal P (the elimination is cheap), the
-    # direct solve; after a failed refinement, its dense least squares would
-    # cost far more and could only find a y less trustworthy.
-    if solved is None and (y is None or qp.diag is not None):
-        try:
-            if qp.diag is not None:
-                solved = _solve_diagonal(qp.diag, A, free, -qp.q, blocks[3])
-            else:
-                solved = solve_augmented(*blocks)
-        except (ValueError, np.linalg.LinAlgError):
-            solved = None
-    if solved is None:
-        return None
-    x[free], y_live = solved
-    if live.all():
-        y = y_live
-    else:
-        y = y.copy()
-        y[live] = y_live
-    x = clip_to_box(x, qp.lb, qp.ub)
-    return None if x is None else (x, y)
-
-
-def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom: np.ndarray):
-    """The augmented system of a diagonal P, with the curved variables eliminated.
-
-    Free variables with p_i > 0 (C) are eliminated exactly; those without
-    curvature (Z) stay, with y: [[0, A_Z'], [A_Z, -S_C]] [x_Z; y] = [t_Z; r],
-    S_C = A_C diag(1/p_C) A_C'. The system is (|Z| + m) square and singular
-    unless |Z| <= m. It is dense, at a cost of O(nnz(A) + m^3), except for a
-    sparse A with ``SPARSE_MIN_ROWS`` rows or more (SuperLU, O(nnz(factor))).
-    """
-    flat = p <= SINGULAR_TOL * max(float(np.max(p, initial=0.0)), np.finfo(float).tiny)
-    Z, C = np.flatnonzero(free & flat), np.flatnonzero(free & ~flat)
-    m = A.shape[0]
-    if Z.size > m:
-        return None
-    A_C = A[:, C]
-    inv = 1.0 / p[C]
-    rhs = np.concatenate([top[Z], bottom - A_C @ (inv * top[C])])
-    if rhs.size == 0:  # no equality rows and nothing free without curvature
-        return inv * top[C], np.zeros(0)
-    if spa.issparse(A) and m >= SPARSE_MIN_ROWS:
-        sol = _solve_bordered_sparse(A[:, Z], A_C, inv, rhs)
-    else:
-        sol = _solve_bordered_dense(A[:, Z], A_C, inv, rhs)
-    if sol is None or not np.isfinite(sol).all():
-        return None
-    x_Z, y = sol[: Z.size], sol[Z.size :]
-    x_free = np.empty(p.shape[0])
-    x_free[Z] = x_Z
-    x_free[C] = inv * (top[C] - A_C.T @ y)
-    return x_free[free], y
-
-
-def _solve_bordered_dense(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-    """[[0, A_Z'], [A_Z, -A_C diag(inv) A_C']]^-1 rhs by dense LU, or None if singular."""
-    A_Z = A_Z.toarray() if spa.issparse(A_Z) else A_Z
-    k = A_Z.shape[1]
-    K = np.block([[np.zeros((k, k)), A_Z.T], [A_Z, -weighted_gram(A_C, inv)]])
-    lu, piv, info = lapack.dgetrf(K)
-    return lapack.dgetrs(lu, piv, rhs)[0] if info == 0 else None
-
-
-def _solve_bordered_sparse(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
-    """The same system by SuperLU (partial pivoting: it is indefinite), or None if singular."""
-    A_Z = spa.csc_matrix(A_Z)
-    k = A_Z.shape[1]
-    S_C = spa.csc_matrix(A_C @ spa.diags(inv) @ A_C.T)
-    K = spa.bmat([[spa.csc_matrix((k, k)), A_Z.T], [A_Z, -S_C]], format="csc")
-    try:
-        return spla.splu(K).solve(rhs)
-    except RuntimeError:  # exactly singular
-        return None
 
 
 def _recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as spa
 
+from ._box import Partition
 from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._validation import BoxQP
 
@@ -43,6 +44,25 @@ def kkt_point(
         "dual_residual_rel": dual / dual_scale,
         "duality_gap_rel": gap / gap_scale,
     }
+
+
+def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition) -> float:
+    """Largest relative KKT residual of the original problem at (x, y).
+
+    Adds the sign condition of the bound multipliers, which qpsolvers'
+    duality gap cannot see when the other bound is infinite.
+    """
+    z_box, kkt = kkt_point(qp, x, y, ~part.free)
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
+    dual_scale = max(
+        1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, qp.A.T @ y, z_box))
+    )
+    movable = qp.lb < qp.ub
+    wrong = np.where(part.lower & movable, np.maximum(z_box, 0.0), 0.0) + np.where(
+        part.upper & movable, np.maximum(-z_box, 0.0), 0.0
+    )
+    sign = float(np.max(wrong, initial=0.0)) / dual_scale
+    return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
 
 
 def _terms(qp: BoxQP, x, y, fixed, residual, absAx, ATy) -> tuple:

@@ -1,0 +1,138 @@
+"""The exact KKT solution of the original problem on a partition (the *polish*).
+
+Both iterations for a semidefinite P (``_alm`` and ``_proximal``) only
+identify a partition; the answer they return is the solution of the original
+problem's KKT system on it, found here, and accepted only when its relative
+residuals (``_residuals.partition_residual``) meet ``Settings.tol``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as spa
+import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
+
+from ._box import Partition
+from ._kkt import (
+    SPARSE_MIN_ROWS,
+    clip_to_box,
+    partition_system,
+    refined_solve,
+    solve_augmented,
+    weighted_gram,
+)
+from ._validation import SINGULAR_TOL, BoxQP
+
+# Residual of a row, relative to the largest row term, that rounding explains.
+ROW_ROUNDING = 1e-12
+
+
+def polish(qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None) -> tuple | None:
+    """KKT solution of the original problem on a partition, or None.
+
+    Solves [[P_FF, A_F'], [A_F, 0]] [x_F; y] = [-q_F - P_FB x_B; b - A_B x_B].
+    A row with no free variable (common at a degenerate vertex) makes that
+    system singular; it is left out when x_B already satisfies it to
+    rounding, and its multiplier is kept from ``y`` (the iterate's). None
+    when the system is singular otherwise (the solution is not unique on the
+    partition) or its answer leaves the box.
+    """
+    free = part.free
+    if not free.any():
+        return None
+    x = x.copy()
+    x[~free] = np.where(part.lower, qp.lb, qp.ub)[~free]
+    A, b = qp.A, qp.b
+    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    live = np.asarray(absA[:, free].sum(axis=1)).ravel() > 0.0
+    if not live.all():
+        if y is None:
+            return None
+        # Measured like the final primal residual: against the largest row term.
+        dead = ~live
+        size = max(1.0, float((absA @ np.abs(x) + np.abs(b)).max(initial=0.0)))
+        if (np.abs(A[dead] @ x - b[dead]) > ROW_ROUNDING * size).any():
+            return None
+        A, b = A[live], b[live]
+    blocks = partition_system(qp.diag, qp.P, qp.q, A, b, x, free)
+    solved = None
+    if y is not None:
+        # Nearest the iterate first: where y is not unique on the partition
+        # (degenerate vertex), a least-squares y can flip the signs of z.
+        start = np.concatenate([x[free], y[live] if not live.all() else y])
+        solved = refined_solve(*blocks, start)
+    # Without an iterate, or for a diagonal P (the elimination is cheap), the
+    # direct solve; after a failed refinement, its dense least squares would
+    # cost far more and could only find a y less trustworthy.
+    if solved is None and (y is None or qp.diag is not None):
+        try:
+            if qp.diag is not None:
+                solved = _solve_diagonal(qp.diag, A, free, -qp.q, blocks[3])
+            else:
+                solved = solve_augmented(*blocks)
+        except (ValueError, np.linalg.LinAlgError):
+            solved = None
+    if solved is None:
+        return None
+    x[free], y_live = solved
+    if live.all():
+        y = y_live
+    else:
+        y = y.copy()
+        y[live] = y_live
+    x = clip_to_box(x, qp.lb, qp.ub)
+    return None if x is None else (x, y)
+
+
+def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom: np.ndarray):
+    """The augmented system of a diagonal P, with the curved variables eliminated.
+
+    Free variables with p_i > 0 (C) are eliminated exactly; those without
+    curvature (Z) stay, with y: [[0, A_Z'], [A_Z, -S_C]] [x_Z; y] = [t_Z; r],
+    S_C = A_C diag(1/p_C) A_C'. The system is (|Z| + m) square and singular
+    unless |Z| <= m. It is dense, at a cost of O(nnz(A) + m^3), except for a
+    sparse A with ``SPARSE_MIN_ROWS`` rows or more (SuperLU, O(nnz(factor))).
+    """
+    flat = p <= SINGULAR_TOL * max(float(np.max(p, initial=0.0)), np.finfo(float).tiny)
+    Z, C = np.flatnonzero(free & flat), np.flatnonzero(free & ~flat)
+    m = A.shape[0]
+    if Z.size > m:
+        return None
+    A_C = A[:, C]
+    inv = 1.0 / p[C]
+    rhs = np.concatenate([top[Z], bottom - A_C @ (inv * top[C])])
+    if rhs.size == 0:  # no equality rows and nothing free without curvature
+        return inv * top[C], np.zeros(0)
+    if spa.issparse(A) and m >= SPARSE_MIN_ROWS:
+        sol = _solve_bordered_sparse(A[:, Z], A_C, inv, rhs)
+    else:
+        sol = _solve_bordered_dense(A[:, Z], A_C, inv, rhs)
+    if sol is None or not np.isfinite(sol).all():
+        return None
+    x_Z, y = sol[: Z.size], sol[Z.size :]
+    x_free = np.empty(p.shape[0])
+    x_free[Z] = x_Z
+    x_free[C] = inv * (top[C] - A_C.T @ y)
+    return x_free[free], y
+
+
+def _solve_bordered_dense(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """[[0, A_Z'], [A_Z, -A_C diag(inv) A_C']]^-1 rhs by dense LU, or None if singular."""
+    A_Z = A_Z.toarray() if spa.issparse(A_Z) else A_Z
+    k = A_Z.shape[1]
+    K = np.block([[np.zeros((k, k)), A_Z.T], [A_Z, -weighted_gram(A_C, inv)]])
+    lu, piv, info = lapack.dgetrf(K)
+    return lapack.dgetrs(lu, piv, rhs)[0] if info == 0 else None
+
+
+def _solve_bordered_sparse(A_Z, A_C, inv: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """The same system by SuperLU (partial pivoting: it is indefinite), or None if singular."""
+    A_Z = spa.csc_matrix(A_Z)
+    k = A_Z.shape[1]
+    S_C = spa.csc_matrix(A_C @ spa.diags(inv) @ A_C.T)
+    K = spa.bmat([[spa.csc_matrix((k, k)), A_Z.T], [A_Z, -S_C]], format="csc")
+    try:
+        return spla.splu(K).solve(rhs)
+    except RuntimeError:  # exactly singular
+        return None
