@@ -136,7 +136,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         # Rows (and bounds) that did not contract get a larger penalty.
         slow = np.abs(rows) > SIGMA_CONTRACTION * previous_rows
         sigma = np.where(slow, np.minimum(sigma * SIGMA_GROWTH, SIGMA_MAX * scale), sigma)
-        bounds = float(np.abs(w - np.clip(w, qp.lb, qp.ub)).max(initial=0.0))
+        bounds = float(np.abs(z).max(initial=0.0)) / tau  # how far w is outside the box
         if bounds > SIGMA_CONTRACTION * previous_bounds:
             tau = min(tau * SIGMA_GROWTH, SIGMA_MAX * scale)
         previous_rows, previous_bounds = np.abs(rows), bounds
@@ -163,7 +163,8 @@ def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol):
         outside = tau * (w - np.clip(w, qp.lb, qp.ub))
         Px = P @ x
         ATy = A.T @ (y + sigma * rows)
-        grad = Px + qp.q + rho * (x - anchor) + ATy + outside
+        smooth = Px + qp.q + rho * (x - anchor) + ATy
+        grad = smooth + outside
         size = max(1.0, *(float(np.abs(v).max(initial=0.0)) for v in (Px, qp.q, ATy, outside)))
         if float(np.abs(grad).max(initial=0.0)) <= inner_tol * size:
             return x, step
@@ -171,8 +172,9 @@ def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol):
         d = _newton_direction(P, A, rho + tau * active, sigma, grad)
         if d is None or not np.isfinite(d).all():
             return None, step
-        t = _exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad)
-        x = x + t * d
+        Ad = A @ d
+        curvature = float(d @ (P @ d) + rho * (d @ d) + Ad @ (sigma * Ad))
+        x = x + _exact_step(w, d, qp.lb, qp.ub, tau, float(smooth @ d), curvature) * d
     return x, MAX_NEWTON
 
 
@@ -191,29 +193,25 @@ def _newton_direction(P, A, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarr
     return sol[:n]
 
 
-def _exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad) -> float:
+def _exact_step(w, d, lb, ub, tau: float, slope: float, curvature: float) -> float:
     """The minimiser t > 0 of phi(x + t d): the root of its monotone, piecewise linear slope.
 
-    The smooth part contributes grad_s'd + t d'(P + rho I + A' sigma A)d; a
-    bound contributes tau d_i (w_i + t d_i - clip(w_i + t d_i)), which changes
-    slope where w_i + t d_i crosses lb_i or ub_i.
+    The smooth part of phi contributes ``slope + t curvature``; a bound term
+    tau/2 dist(w + t d, box)^2 contributes tau d_i (w_i + t d_i - clip(w_i +
+    t d_i)), which changes slope where w_i + t d_i crosses lb_i or ub_i.
     """
-    Ad = A @ d
-    w = x + z / tau
-    outside = tau * (w - np.clip(w, qp.lb, qp.ub))
-    const = float(grad @ d - outside @ d)
-    slope = float(d @ (P @ d) + rho * (d @ d) + Ad @ (sigma * Ad))
+    const = slope
     # Bound terms active at t = 0+.
-    low_now = (w < qp.lb) | ((w == qp.lb) & (d < 0))
-    up_now = (w > qp.ub) | ((w == qp.ub) & (d > 0))
+    low_now = (w < lb) | ((w == lb) & (d < 0))
+    up_now = (w > ub) | ((w == ub) & (d > 0))
     now = low_now | up_now
-    bound_now = np.where(low_now, qp.lb, qp.ub)
+    bound_now = np.where(low_now, lb, ub)
     const += float(tau * (d[now] @ (w[now] - bound_now[now])))
-    slope += float(tau * (d[now] @ d[now]))
+    slope = curvature + float(tau * (d[now] @ d[now]))
     # Events: a bound term starts (+) or stops (-) at t = (bound - w)/d.
     times, dconst, dslope = [], [], []
     with np.errstate(divide="ignore", invalid="ignore"):
-        for bound, entering in ((qp.lb, d < 0), (qp.ub, d > 0)):
+        for bound, entering in ((lb, d < 0), (ub, d > 0)):
             t = (bound - w) / d
             ok = np.isfinite(t) & (t > 0) & (d != 0)
             sign = np.where(entering, 1.0, -1.0)[ok]

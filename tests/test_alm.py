@@ -42,19 +42,22 @@ def test_exact_step_minimises_phi_along_the_direction(seed, n, m):
     y, z = rng.standard_normal(m), rng.standard_normal(n)
     sigma, tau, rho = 10.0 ** rng.uniform(-1, 3, m), 10.0 ** rng.uniform(-1, 3), 1e-3
     d = rng.standard_normal(n)
-    h = 1e-7
-    grad = np.array(
-        [
-            (
-                _phi(qp, P, A, x + h * e, y, z, sigma, tau, rho, anchor)
-                - _phi(qp, P, A, x - h * e, y, z, sigma, tau, rho, anchor)
-            )
-            / (2 * h)
-            for e in np.eye(n)
-        ]
-    )
-    d = -d if grad @ d > 0 else d  # the Newton direction is one of descent
-    t = _alm._exact_step(qp, P, A, x, y, z, sigma, tau, rho, anchor, d, grad)
+    w = x + z / tau
+
+    def smooth(s):  # phi without its bound terms, along d
+        box = 0.5 * tau * np.sum((w + s * d - np.clip(w + s * d, lb, ub)) ** 2)
+        return _phi(qp, P, A, x + s * d, y, z, sigma, tau, rho, anchor) - box
+
+    h = 1e-2  # the smooth part is quadratic: central differences are exact
+    slope = (smooth(h) - smooth(-h)) / (2 * h)
+    curvature = (smooth(h) - 2 * smooth(0.0) + smooth(-h)) / h**2
+    full_slope = (
+        _phi(qp, P, A, x + 1e-7 * d, y, z, sigma, tau, rho, anchor)
+        - _phi(qp, P, A, x - 1e-7 * d, y, z, sigma, tau, rho, anchor)
+    ) / 2e-7
+    if full_slope > 0:  # the Newton direction is one of descent
+        d, slope = -d, -slope
+    t = _alm._exact_step(w, d, lb, ub, tau, slope, curvature)
 
     def along(s):
         return _phi(qp, P, A, x + s * d, y, z, sigma, tau, rho, anchor)
