@@ -98,7 +98,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     y, z = np.zeros(m), np.zeros(n)
     previous_rows = np.full(m, np.inf)
     previous_bounds = np.inf
-    accepted, accepted_at = None, 0
+    accepted, deadline = None, MAX_OUTER
     newton = 0
     inner_tol = INNER_START
     best, stalls, unconverged = np.inf, 0, 0
@@ -123,14 +123,13 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         if polished is not None:
             pres = partition_residual(original, *polished, new_part)
             if pres <= settings.tol and (accepted is None or pres < accepted[0]):
+                deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
                 accepted = (pres, *polished, new_part)
         # A polish within tol but above rounding (a slightly wrong partition
         # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
         # the exact partition a few iterations later.
-        if accepted is not None and (accepted[0] <= EXACT or k >= accepted_at + EXTRA_ITERATIONS):
+        if accepted is not None and (accepted[0] <= EXACT or k >= deadline):
             return _found(accepted, newton)
-        if accepted is not None and accepted_at == 0:
-            accepted_at = k
         if settings.verbose:
             print(f"alm {k}: res {res:.1e} newton {steps} sigma {sigma.max():.1e} tau {tau:.1e}")
         # Rows (and bounds) that did not contract get a larger penalty.
