@@ -169,9 +169,13 @@ def partition_system(diag, P, q: np.ndarray, A, b: np.ndarray, x: np.ndarray, fr
 
 # Largest augmented system solved densely by least squares when it is singular.
 LSTSQ_MAX = 3000
-# Regularisation of the refined solve (relative to max |K|), its steps, and
-# the residual (relative to the largest term) it must reach.
-REFINE_EPS = 1e-8
+# Regularisations of the refined solve (relative to max |K|), tried in turn,
+# its steps, and the residual (relative to the largest term) it must reach.
+# A step shrinks the error along an eigenvalue lambda of K by
+# eps / (eps + lambda): near a degenerate vertex K has eigenvalues of 1e-7
+# of its largest, where 1e-8 gains 0.85 a step (CVXQP1_M); 1e-12 converges in
+# a few steps, unless its LU is too inaccurate, and then 1e-8 is the fallback.
+REFINE_EPS = (1e-12, 1e-8)
 REFINE_STEPS = 50
 REFINE_TOL = 1e-14
 
@@ -241,13 +245,22 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     A_F = spa.csc_matrix(A_F)
     K = spa.bmat([[H, A_F.T], [A_F, spa.csc_matrix((m, m))]], format="csc")
     absK = abs(K)
-    eps = REFINE_EPS * max(1.0, float(absK.max()))
-    shift = spa.diags(np.concatenate([np.full(k, eps), np.full(m, -eps)]))
-    try:
-        lu = spla.splu(spa.csc_matrix(K + shift))
-    except RuntimeError:
-        return None
     rhs = np.concatenate([top, bottom])
+    signs = np.concatenate([np.ones(k), -np.ones(m)])
+    for relative in REFINE_EPS:
+        eps = relative * max(1.0, float(absK.max()))
+        try:
+            lu = spla.splu(spa.csc_matrix(K + spa.diags(eps * signs)))
+        except RuntimeError:
+            continue
+        best = _refine(K, absK, lu, rhs, start)
+        if best is not None:
+            return best[:k], best[k:]
+    return None
+
+
+def _refine(K, absK, lu, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | None:
+    """Iterative refinement of K s = rhs from ``start`` with an approximate LU of K."""
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
     for _ in range(REFINE_STEPS):
         residual = rhs - K @ sol
@@ -257,8 +270,7 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
         # Past REFINE_TOL (normwise), refine on while the rows' own errors
         # fall: a row of small terms (A x = b beside a large P x) reaches its
         # rounding floor only then, and the duality gap multiplies its
-        # residual by y. Near a singular system each step gains little (0.6
-        # seen), hence the 0.9 and the many steps.
+        # residual by y.
         rowwise = float((error_rows / np.maximum(size, np.finfo(float).tiny)).max(initial=0.0))
         error = (normwise if normwise > REFINE_TOL else 0.0, rowwise)
         if best_error[0] == 0.0 and error[1] > 0.9 * best_error[1]:
@@ -268,9 +280,7 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
         sol = sol + lu.solve(residual)
         if not np.isfinite(sol).all():
             break
-    if best is None or best_error[0] > 0.0:
-        return None
-    return best[:k], best[k:]
+    return best if best is not None and best_error[0] == 0.0 else None
 
 
 def clip_to_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
