@@ -30,10 +30,12 @@ only when the original problem's relative residuals meet ``Settings.tol``.
 When it does not get there (its Newton steps stop converging twice in a row,
 or the residual stops halving), the caller falls back to the proximal
 partitioning loop, which also gives the infeasibility certificates. Measured
-on the Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.5 s (the
+on the Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.4 s (the
 lifted loop did not finish in 10 s), GOULDQP3 0.2 s (4 s), CVXQP*_S 2-20x
-faster; on LP-like problems (QGROW*, QBANDM: most rows of P zero) its
-Newton steps cross one bound at a time and it gives up, at a cost of 0.3-1 s.
+faster, and the LP-like GOULDQP2 (half the diagonal of P zero), QSCSD6 and
+QBANDM in 2-3 s, with 100-300 Newton steps per inner solve (9 s, a stall,
+and 0.7 s in the fallback). At the degenerate vertices of QGROW* the polish
+fails, the iteration gives up, and the detour costs 1-7 s.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import scipy.sparse.linalg as spla
 
 from ._active_set import Result, Settings
 from ._box import Partition
-from ._polish import polish
+from ._polish import candidate_partitions, polish
 from ._residuals import partition_residual
 
 # Penalties relative to the largest diagonal entry of P: the bound penalty
@@ -60,12 +62,24 @@ SIGMA_CONTRACTION = 0.25
 SIGMA_MAX = 1e8
 RHO = 1e-8
 MAX_OUTER = 60
-MAX_NEWTON = 40
+# Newton steps per inner solve: on LP-like problems the active set changes by
+# a few bounds a step, and GOULDQP2 and QSCSD6 needed 100-300 (at 40 both
+# fell back to the proximal loop: 9 s and a stall, against 2.4 s and 2.8 s).
+MAX_NEWTON = 300
+# Once the residual is below NEAR_SOLUTION, the steps start next to the
+# answer, where semismooth Newton converges in a few: hundreds there mean a
+# degenerate vertex (QGROW*: 300 and 300 again at 5e-8), left to the fallback
+# after MAX_NEWTON_NEAR.
+NEAR_SOLUTION = 1e-6
+MAX_NEWTON_NEAR = 40
 MAX_UNCONVERGED = 2
 # Inner tolerance on |grad phi| relative to the largest gradient term: starts
-# at INNER_START and shrinks with the outer residual.
+# at INNER_START and shrinks by INNER_DECREASE each outer iteration (and to
+# a tenth of the outer residual), as in QPALM; shrinking with the residual
+# alone, it stayed put when the residual did (GOULDQP2 at 5e-2).
 INNER_START = 1e-2
 INNER_FLOOR = 1e-9
+INNER_DECREASE = 0.1
 # Outer iterations without halving the best residual before giving up.
 STALL_ITERATIONS = 5
 # A polished point this close to rounding (relative KKT residual) is taken at
@@ -103,13 +117,14 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     inner_tol = INNER_START
     best, stalls, unconverged = np.inf, 0, 0
     for k in range(1, MAX_OUTER + 1):
-        x, steps = _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol)
+        limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
+        x, steps = _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit)
         if x is None:
             return None
         newton += steps
         # Semismooth Newton that does not converge (LP-like rows of P, steps
         # that cross one bound at a time) is better left to the fallback.
-        unconverged = unconverged + 1 if steps == MAX_NEWTON else 0
+        unconverged = unconverged + 1 if steps == limit else 0
         if unconverged >= MAX_UNCONVERGED:
             break
         rows = A @ x - qp.b
@@ -119,12 +134,16 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         new_part = Partition(z < 0.0, z > 0.0)
         x_orig, y_orig = D * x, E * y
         res = partition_residual(original, x_orig, y_orig, new_part)
-        polished = polish(original, x_orig, new_part, y_orig)
-        if polished is not None:
-            pres = partition_residual(original, *polished, new_part)
+        # LP-like variables sit at a bound with z = 0 (QSCSD8: 80 of them);
+        # left free, the polish moves them along the face, out of the box.
+        for candidate in candidate_partitions(original, x_orig, new_part, True, res):
+            polished = polish(original, x_orig, candidate, y_orig)
+            if polished is None:
+                continue
+            pres = partition_residual(original, *polished, candidate)
             if pres <= settings.tol and (accepted is None or pres < accepted[0]):
                 deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
-                accepted = (pres, *polished, new_part)
+                accepted = (pres, *polished, candidate)
         # A polish within tol but above rounding (a slightly wrong partition
         # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
         # the exact partition a few iterations later.
@@ -141,7 +160,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         previous_rows, previous_bounds = np.abs(rows), bounds
         # The polish, not the inner solve, gives the digits: past INNER_FLOOR
         # a semismooth Newton step at a large penalty only meets rounding.
-        inner_tol = max(min(inner_tol, 0.1 * res), INNER_FLOOR)
+        inner_tol = max(min(INNER_DECREASE * inner_tol, 0.1 * res), INNER_FLOOR)
         best, stalls = (res, 0) if res < 0.5 * best else (best, stalls + 1)
         if stalls >= STALL_ITERATIONS:
             break
@@ -153,10 +172,10 @@ def _found(accepted: tuple, newton: int) -> Result:
     return Result("optimal", x, y, newton, part, ["alm", "exact_polish"], residual=pres)
 
 
-def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol):
+def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit: int):
     """Semismooth Newton with exact line search on phi; (x, Newton steps) or (None, steps)."""
     anchor = x.copy()
-    for step in range(MAX_NEWTON):
+    for step in range(limit):
         rows = A @ x - qp.b
         w = x + z / tau
         outside = tau * (w - np.clip(w, qp.lb, qp.ub))
@@ -174,7 +193,7 @@ def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol):
         Ad = A @ d
         curvature = float(d @ (P @ d) + rho * (d @ d) + Ad @ (sigma * Ad))
         x = x + _exact_step(w, d, qp.lb, qp.ub, tau, float(smooth @ d), curvature) * d
-    return x, MAX_NEWTON
+    return x, limit
 
 
 def _newton_direction(P, A, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):

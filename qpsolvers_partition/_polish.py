@@ -26,6 +26,10 @@ from ._validation import SINGULAR_TOL, BoxQP
 
 # Residual of a row, relative to the largest row term, that rounding explains.
 ROW_ROUNDING = 1e-12
+# Residual below which polish is tried on the snapped partition, and the
+# distance to a bound (relative to max |x|) that counts as at the bound.
+POLISH_BELOW = 1e-6
+NEAR_BOUND = 1e-9
 
 
 def polish(qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None) -> tuple | None:
@@ -83,6 +87,30 @@ def polish(qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = Non
         y[live] = y_live
     x = clip_to_box(x, qp.lb, qp.ub)
     return None if x is None else (x, y)
+
+
+def candidate_partitions(
+    qp: BoxQP, x: np.ndarray, part: Partition, repeated: bool, res: float
+) -> list[Partition]:
+    """Partitions on which to try the exact KKT solve of the original problem.
+
+    The iterate's own partition once it repeats; and, once the residual is
+    small, the partition with every free variable within rounding of a bound
+    (relative to max |x|) fixed there. At a degenerate vertex the free set
+    flips between such variables from one subproblem to the next and never
+    repeats; fixing them also makes the KKT system square. A wrong guess
+    costs one solve: the answer must still meet ``tol``.
+    """
+    candidates = [part] if repeated else []
+    if res > POLISH_BELOW:
+        return candidates
+    near = NEAR_BOUND * max(1.0, float(np.abs(x).max(initial=0.0)))
+    lower = part.lower | (part.free & (x <= qp.lb + near))
+    upper = (part.upper | (part.free & (x >= qp.ub - near))) & ~lower
+    snapped = Partition(lower, upper)
+    if not repeated or not np.array_equal(snapped.free, part.free):
+        candidates.append(snapped)
+    return candidates
 
 
 def _solve_diagonal(p: np.ndarray, A, free: np.ndarray, top: np.ndarray, bottom: np.ndarray):

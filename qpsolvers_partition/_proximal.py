@@ -49,7 +49,7 @@ import scipy.sparse as spa
 from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
 from ._alm import solve_alm
 from ._box import Partition
-from ._polish import polish
+from ._polish import candidate_partitions, polish
 from ._residuals import partition_residual
 from ._validation import SINGULAR_TOL, BoxQP
 
@@ -82,10 +82,6 @@ ROUNDING_FLOOR = 100.0
 # (between tol and INNER_MAX) times the largest row term.
 INNER_ABS = 0.1
 INNER_MAX = 1e-6
-# Residual below which polish is tried on the snapped partition, and the
-# distance to a bound (relative to max |x|) that counts as at the bound.
-POLISH_BELOW = 1e-6
-NEAR_BOUND = 1e-9
 # Proximal weight of the multipliers relative to rho.
 DELTA = 1.0
 # Above this many entries the lifted rows of a dense P are built sparse.
@@ -166,7 +162,7 @@ def solve_proximal(
             best = (res, *point)
         repeated = part is not None and np.array_equal(new_part.free, part.free)
         converged = res <= settings.tol
-        for candidate in _polish_partitions(qp, point[0], point[2], repeated or converged, res):
+        for candidate in candidate_partitions(qp, point[0], point[2], repeated or converged, res):
             polished = polish(qp, point[0], candidate, point[1])
             if polished is not None:
                 px, py = polished
@@ -220,30 +216,6 @@ def _polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) 
     if res > settings.tol:
         return None
     return _done(px, py, part, 0, 0, {"exact_polish"}, res)
-
-
-def _polish_partitions(
-    qp: BoxQP, x: np.ndarray, part: Partition, repeated: bool, res: float
-) -> list[Partition]:
-    """Partitions on which to try the exact KKT solve of the original problem.
-
-    The iterate's own partition once it repeats; and, once the residual is
-    small, the partition with every free variable within rounding of a bound
-    (relative to max |x|) fixed there. At a degenerate vertex the free set
-    flips between such variables from one subproblem to the next and never
-    repeats; fixing them also makes the KKT system square. A wrong guess
-    costs one solve: the answer must still meet ``tol``.
-    """
-    candidates = [part] if repeated else []
-    if res > POLISH_BELOW:
-        return candidates
-    near = NEAR_BOUND * max(1.0, float(np.abs(x).max(initial=0.0)))
-    lower = part.lower | (part.free & (x <= qp.lb + near))
-    upper = (part.upper | (part.free & (x >= qp.ub - near))) & ~lower
-    snapped = Partition(lower, upper)
-    if not repeated or not np.array_equal(snapped.free, part.free):
-        candidates.append(snapped)
-    return candidates
 
 
 def _inner_settings(qp: BoxQP, settings: Settings, x: np.ndarray, res: float) -> Settings:

@@ -78,3 +78,27 @@ def test_a_sparse_semidefinite_problem_is_solved_without_densifying_its_lift():
     assert sol.found
     assert "alm" in sol.extras["safeguards"]
     assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def test_an_lp_like_problem_is_solved_by_the_augmented_lagrangian():
+    # GOULDQP2: half the diagonal of P is zero. Its semismooth Newton solves
+    # need 100-300 steps (a few bounds change per step), and with the inner
+    # tolerance shrinking only with a stalled outer residual (5e-2), the
+    # iteration gave up and the proximal loop took 9 s.
+    (bp,) = maros.load(max_n=100_000, names={"GOULDQP2"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert "alm" in sol.extras["safeguards"]
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def test_a_degenerate_vertex_is_polished_to_rounding():
+    # CVXQP1_M: A_F has rank 495 for 500 rows at the solution, and |y| reaches
+    # 2e5, so the gap is the primal residual times 2e5. Refinement with a
+    # regularisation of 1e-8 (of max |K|) gained 0.85 a step and stopped at
+    # 1.4e-12 (a gap of 1.3e-7); 1e-12 reaches rounding in four steps.
+    (bp,) = maros.load(max_n=100_000, names={"CVXQP1_M"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert sol.primal_residual() <= 1e-14
+    assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
