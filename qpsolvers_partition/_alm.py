@@ -48,7 +48,7 @@ import scipy.sparse.linalg as spla
 
 from ._active_set import Result, Settings
 from ._box import Partition
-from ._polish import candidate_partitions, polish
+from ._polish import POLISH_BELOW, candidate_partitions, crossover, polish
 from ._residuals import partition_residual
 
 # Penalties relative to the largest diagonal entry of P: the bound penalty
@@ -86,6 +86,9 @@ STALL_ITERATIONS = 5
 # once; one within tol only after EXTRA_ITERATIONS more tries.
 EXACT = 1e-14
 EXTRA_ITERATIONS = 3
+# Crossovers (``_polish.crossover``, up to 20 exact solves each) per solve:
+# once the residual is below POLISH_BELOW and no polish meets tol.
+CROSSINGS = 2
 
 
 def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
@@ -116,6 +119,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     newton = 0
     inner_tol = INNER_START
     best, stalls, unconverged = np.inf, 0, 0
+    crossings = 0
     for k in range(1, MAX_OUTER + 1):
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
         x, steps = _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit)
@@ -136,14 +140,25 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         res = partition_residual(original, x_orig, y_orig, new_part)
         # LP-like variables sit at a bound with z = 0 (QSCSD8: 80 of them);
         # left free, the polish moves them along the face, out of the box.
-        for candidate in candidate_partitions(original, x_orig, new_part, True, res):
+        found = []
+        candidates = candidate_partitions(original, x_orig, new_part, True, res)
+        for candidate in candidates:
             polished = polish(original, x_orig, candidate, y_orig)
-            if polished is None:
-                continue
-            pres = partition_residual(original, *polished, candidate)
+            if polished is not None:
+                pres = partition_residual(original, *polished, candidate)
+                found.append((pres, *polished, candidate))
+        # Several bounds away from an exact partition (degenerate faces), a
+        # few active-set steps on the original problem finish the job.
+        exact = any(f[0] <= settings.tol for f in found)
+        if accepted is None and not exact and res <= POLISH_BELOW and crossings < CROSSINGS:
+            crossings += 1
+            crossed = crossover(original, x_orig, candidates[-1], y_orig, settings.tol)
+            if crossed is not None:
+                found.append((crossed[3], *crossed[:3]))
+        for pres, px, py, candidate in found:
             if pres <= settings.tol and (accepted is None or pres < accepted[0]):
                 deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
-                accepted = (pres, *polished, candidate)
+                accepted = (pres, px, py, candidate)
         # A polish within tol but above rounding (a slightly wrong partition
         # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
         # the exact partition a few iterations later.

@@ -102,3 +102,66 @@ def test_a_degenerate_vertex_is_polished_to_rounding():
     assert sol.found
     assert sol.primal_residual() <= 1e-14
     assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def _dense_convex_problem(seed: int, n: int = 30, m: int = 8):
+    rng = np.random.default_rng(seed)
+    F = rng.standard_normal((n, n // 3))
+    P = F @ F.T + 0.1 * np.eye(n)
+    A = rng.standard_normal((m, n))
+    b = A @ rng.uniform(0.2, 0.8, n)
+    q = 3.0 * rng.standard_normal(n)
+    return qpsolvers.Problem(P, q, A=A, b=b, lb=np.zeros(n), ub=np.ones(n))
+
+
+def _perturbed_partition(seed: int):
+    """A problem, its solution, and its exact partition with four variables moved."""
+    from qpsolvers_partition._box import Partition
+
+    problem = _dense_convex_problem(seed)
+    exact = qpsolvers.solve_problem(problem, solver="daqp", primal_tol=1e-12)
+    assert exact.found
+    fixed = (exact.x <= 1e-9) | (exact.x >= 1 - 1e-9)
+    lower, upper = fixed & (exact.x < 0.5), fixed & (exact.x >= 0.5)
+    # Two fixed variables freed (their solve leaves the box: the primal
+    # steps fix them again) and two free ones fixed at their nearer bound
+    # (their multipliers get the wrong sign: the dual steps free them).
+    rng = np.random.default_rng(seed)
+    for i in rng.choice(np.flatnonzero(fixed), size=2, replace=False):
+        lower[i] = upper[i] = False
+    for i in rng.choice(np.flatnonzero(~fixed), size=2, replace=False):
+        (lower if exact.x[i] < 0.5 else upper)[i] = True
+    return problem, exact, Partition(lower, upper)
+
+
+def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
+    from qpsolvers_partition._polish import crossover
+    from qpsolvers_partition._validation import normalize
+
+    # Active-set steps can cycle or run into a partition without solution:
+    # the crossover is a heuristic whose answers are checked, not a method
+    # that always converges. Measured: 39 of these 40 (seed 21 fails).
+    reached = 0
+    for seed in range(40):
+        problem, exact, start = _perturbed_partition(seed)
+        qp = normalize(*problem.unpack())
+        found = crossover(qp, exact.x, start, exact.y, 1e-12)
+        if found is None:
+            continue
+        x, y, part, residual = found
+        assert residual <= 1e-12
+        assert np.abs(x - exact.x).max() <= 1e-7
+        reached += 1
+    assert reached >= 36
+
+
+def test_a_degenerate_lp_like_face_is_crossed_over_to_an_exact_vertex():
+    # QSCSD8: the augmented Lagrangian reaches a relative residual of 3e-11,
+    # but 50-80 variables sit at a bound with z = 0 and the partitions read
+    # off its iterates are not exact (their polish leaves the box); five to
+    # fifteen active-set steps on the original problem reach one that is.
+    (bp,) = maros.load(max_n=100_000, names={"QSCSD8"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
+    assert sol.found
+    assert "alm" in sol.extras["safeguards"]
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
