@@ -376,6 +376,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", type=Path, default=DATA_DIR, help="directory of .mat files")
     p.add_argument("--results", type=Path, help="results CSV (default: under comparisons/results)")
     p.add_argument("--rerun", action="store_true", help="solve again pairs already in the CSV")
+    p.add_argument(
+        "--rerun-timeouts",
+        action="store_true",
+        help="with --rerun, also pairs whose recorded runtime exceeds the time limit "
+        "(qpbenchmark keeps those otherwise)",
+    )
     p.add_argument("--author", default="qpsolvers-partition", help="'Run by' field of the report")
     p.add_argument("-v", "--verbose", action="store_true", help="log every solve")
     return p
@@ -400,7 +406,13 @@ def main(argv: list[str] | None = None) -> int:
     results = qpbenchmark.Results(path, test_set)
     if args.command == "run":
         with hard_limit(args.hard_limit):
-            qpbenchmark.run(test_set, results, rerun=args.rerun, verbose=args.verbose)
+            qpbenchmark.run(
+                test_set,
+                results,
+                rerun=args.rerun,
+                rerun_timeouts=args.rerun_timeouts,
+                verbose=args.verbose,
+            )
     elif not path.exists():
         sys.exit(f"no results to report: {path} does not exist (run first)")
     print(f"wrote {write_report(results, args.author)} from {path}")

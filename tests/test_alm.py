@@ -3,6 +3,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 import qpsolvers
 import scipy.sparse as spa
 from hypothesis import given, settings
@@ -68,27 +69,28 @@ def test_exact_step_minimises_phi_along_the_direction(seed, n, m):
     assert along(t) <= best.fun + 1e-6 * scale
 
 
-def test_a_sparse_semidefinite_problem_is_solved_without_densifying_its_lift():
-    # CVXQP2_M: P semidefinite with 6968 nonzeros in 1000 x 1000. The lifted
-    # partitioning loop built a dense 1250-row Schur complement per dual step
-    # and did not finish in 10 s; the augmented Lagrangian's sparse Newton
-    # steps and the exact polish of the partition they identify take 0.5 s.
-    (bp,) = maros.load(max_n=100_000, names={"CVXQP2_M"})
+def _solve_maros(name: str) -> qpsolvers.Solution:
+    (bp,) = maros.load(max_n=100_000, names={name})
     sol = qpsolvers.solve_problem(bp.problem, solver="partition")
     assert sol.found
     assert "alm" in sol.extras["safeguards"]
-    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+    return sol
 
 
-def test_an_lp_like_problem_is_solved_by_the_augmented_lagrangian():
-    # GOULDQP2: half the diagonal of P is zero. Its semismooth Newton solves
-    # need 100-300 steps (a few bounds change per step), and with the inner
-    # tolerance shrinking only with a stalled outer residual (5e-2), the
-    # iteration gave up and the proximal loop took 9 s.
-    (bp,) = maros.load(max_n=100_000, names={"GOULDQP2"})
-    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
-    assert sol.found
-    assert "alm" in sol.extras["safeguards"]
+# Each solved by the augmented Lagrangian path, to qpbenchmark's high accuracy:
+# - CVXQP2_M: P semidefinite with 6968 nonzeros in 1000 x 1000. The lifted
+#   partitioning loop built a dense 1250-row Schur complement per dual step
+#   and did not finish in 10 s; the sparse Newton steps take 0.5 s.
+# - GOULDQP2: half the diagonal of P is zero. Its Newton solves need 100-300
+#   steps (a few bounds change per step); with the inner tolerance shrinking
+#   only with a stalled outer residual (5e-2), the iteration gave up and the
+#   proximal loop took 9 s.
+# - QSCSD8: its iterates reach a relative 3e-11, but 50-80 variables sit at a
+#   bound with z = 0 and the polish of their partitions leaves the box; the
+#   crossover's active-set steps on the original problem reach an exact one.
+@pytest.mark.parametrize("name", ["CVXQP2_M", "GOULDQP2", "QSCSD8"])
+def test_maros_problems_solved_by_the_augmented_lagrangian(name):
+    sol = _solve_maros(name)
     assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
 
 
@@ -97,9 +99,7 @@ def test_a_degenerate_vertex_is_polished_to_rounding():
     # 2e5, so the gap is the primal residual times 2e5. Refinement with a
     # regularisation of 1e-8 (of max |K|) gained 0.85 a step and stopped at
     # 1.4e-12 (a gap of 1.3e-7); 1e-12 reaches rounding in four steps.
-    (bp,) = maros.load(max_n=100_000, names={"CVXQP1_M"})
-    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
-    assert sol.found
+    sol = _solve_maros("CVXQP1_M")
     assert sol.primal_residual() <= 1e-14
     assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
 
@@ -153,15 +153,3 @@ def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
         assert np.abs(x - exact.x).max() <= 1e-7
         reached += 1
     assert reached >= 36
-
-
-def test_a_degenerate_lp_like_face_is_crossed_over_to_an_exact_vertex():
-    # QSCSD8: the augmented Lagrangian reaches a relative residual of 3e-11,
-    # but 50-80 variables sit at a bound with z = 0 and the partitions read
-    # off its iterates are not exact (their polish leaves the box); five to
-    # fifteen active-set steps on the original problem reach one that is.
-    (bp,) = maros.load(max_n=100_000, names={"QSCSD8"})
-    sol = qpsolvers.solve_problem(bp.problem, solver="partition")
-    assert sol.found
-    assert "alm" in sol.extras["safeguards"]
-    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
