@@ -25,17 +25,18 @@ polish and the acceptance test on the original one.
 Unlike the dual partitioning iteration on a lifted problem (``_proximal``),
 nothing here densifies P: a step costs one sparse LU of an (n + m) matrix with
 the nonzeros of P and A. It is a first attempt only: its answer is the exact
-KKT solution of the partition it identifies (``_polish.polish``), accepted
-only when the original problem's relative residuals meet ``Settings.tol``.
-When it does not get there (its Newton steps stop converging twice in a row,
-or the residual stops halving), the caller falls back to the proximal
-partitioning loop, which also gives the infeasibility certificates. Measured
-on the Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.4 s (the
-lifted loop did not finish in 10 s), GOULDQP3 0.2 s (4 s), CVXQP*_S 2-20x
-faster, and the LP-like GOULDQP2 (half the diagonal of P zero), QSCSD6 and
-QBANDM in 2-3 s, with 100-300 Newton steps per inner solve (9 s, a stall,
-and 0.7 s in the fallback). At the degenerate vertices of QGROW* the polish
-fails, the iteration gives up, and the detour costs 1-7 s.
+KKT solution of a partition it identifies (``_polish.polish``, or the
+active-set steps of ``_crossover`` from there), accepted only when the
+original problem's relative residuals meet ``Settings.tol``. When it does
+not get there (its Newton steps stop converging twice in a row, or the
+residual stops halving), the caller falls back to the proximal partitioning
+loop, which also gives the infeasibility certificates. Measured on the
+Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.4 s (the lifted
+loop did not finish in 10 s), GOULDQP3 0.2 s (4 s), CVXQP*_S 2-20x faster;
+the LP-like GOULDQP2 (half the diagonal of P zero), QSCSD6 and QBANDM in
+2-3 s, with 100-300 Newton steps per inner solve (9 s, a stall, and 0.7 s in
+the fallback); QSCSD8 and QGROW7/15/22, whose partitions are a few bounds
+from exact at degenerate faces, through the crossover in 1-7 s.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ import scipy.sparse.linalg as spla
 
 from ._active_set import Result, Settings
 from ._box import Partition
-from ._polish import POLISH_BELOW, candidate_partitions, crossover, polish
+from ._crossover import crossover
+from ._polish import POLISH_BELOW, candidate_partitions, polish
 from ._residuals import partition_residual
 
 # Penalties relative to the largest diagonal entry of P: the bound penalty
@@ -86,7 +88,7 @@ STALL_ITERATIONS = 5
 # once; one within tol only after EXTRA_ITERATIONS more tries.
 EXACT = 1e-14
 EXTRA_ITERATIONS = 3
-# Crossovers (``_polish.crossover``, up to 20 exact solves each) per solve:
+# Crossovers (``_crossover.crossover``, up to 50 exact solves each) per solve:
 # once the residual is below POLISH_BELOW and no polish meets tol.
 CROSSINGS = 2
 
@@ -146,7 +148,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
             polished = polish(original, x_orig, candidate, y_orig)
             if polished is not None:
                 pres = partition_residual(original, *polished, candidate)
-                found.append((pres, *polished, candidate))
+                found.append((pres, *polished, candidate, "exact_polish"))
         # Several bounds away from an exact partition (degenerate faces), a
         # few active-set steps on the original problem finish the job.
         exact = any(f[0] <= settings.tol for f in found)
@@ -154,11 +156,11 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
             crossings += 1
             crossed = crossover(original, x_orig, candidates[-1], y_orig, settings.tol)
             if crossed is not None:
-                found.append((crossed[3], *crossed[:3]))
-        for pres, px, py, candidate in found:
+                found.append((crossed[3], *crossed[:3], "crossover"))
+        for pres, px, py, candidate, how in found:
             if pres <= settings.tol and (accepted is None or pres < accepted[0]):
                 deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
-                accepted = (pres, px, py, candidate)
+                accepted = (pres, px, py, candidate, how)
         # A polish within tol but above rounding (a slightly wrong partition
         # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
         # the exact partition a few iterations later.
@@ -183,8 +185,8 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
 
 
 def _found(accepted: tuple, newton: int) -> Result:
-    pres, x, y, part = accepted
-    return Result("optimal", x, y, newton, part, ["alm", "exact_polish"], residual=pres)
+    pres, x, y, part, how = accepted
+    return Result("optimal", x, y, newton, part, ["alm", how], residual=pres)
 
 
 def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit: int):

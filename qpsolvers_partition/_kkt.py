@@ -270,7 +270,8 @@ def _refine(K, absK, lu, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | Non
         # Past REFINE_TOL (normwise), refine on while the rows' own errors
         # fall: a row of small terms (A x = b beside a large P x) reaches its
         # rounding floor only then, and the duality gap multiplies its
-        # residual by y.
+        # residual by y. Near a singular system each step gains little (0.6
+        # seen), hence the 0.9 and the many steps.
         rowwise = float((error_rows / np.maximum(size, np.finfo(float).tiny)).max(initial=0.0))
         error = (normwise if normwise > REFINE_TOL else 0.0, rowwise)
         if best_error[0] == 0.0 and error[1] > 0.9 * best_error[1]:

@@ -222,10 +222,9 @@ def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
 def _singular_dense(P: np.ndarray) -> bool:
     """Cholesky with a condition estimate; eigenvalues only when in doubt.
 
-    A semidefinite P has zero rows where its diagonal is zero (a 2 x 2
-    minor [[0, a], [a, d]] would be negative): those are checked, and the
-    eigenvalues are those of the rest. LP-like problems are mostly such
-    rows: QSCSD8's eigenvalues took 2.1 s for n = 2750, its 140 curved
+    Rows that are exactly zero (variables without curvature) only add zero
+    eigenvalues: those of the other rows decide. LP-like problems are mostly
+    such rows: QSCSD8's eigenvalues took 2.1 s for n = 2750, its 140 curved
     variables take milliseconds.
     """
     factor, info = lapack.dpotrf(P, lower=1)
@@ -234,16 +233,9 @@ def _singular_dense(P: np.ndarray) -> bool:
         rcond, info = lapack.dpocon(factor, anorm, uplo="L")
         if info == 0 and rcond > SINGULAR_TOL:
             return False
-    flat = np.diagonal(P) == 0.0
-    if flat.any():
-        rows = np.flatnonzero(flat)
-        if np.abs(P[rows]).max() > 0.0:
-            i = int(rows[np.abs(P[rows]).max(axis=1).argmax()])
-            raise ValueError(
-                f"P is not positive semidefinite (P[{i}, {i}] = 0 but row {i} is not "
-                "zero); the problem is not convex"
-            )
-        curved = np.flatnonzero(~flat)
+    zero = ~P.any(axis=1)
+    if zero.any():
+        curved = np.flatnonzero(~zero)
         _singular(np.linalg.eigvalsh(P[np.ix_(curved, curved)]))
         return True
     return _singular(np.linalg.eigvalsh(P))

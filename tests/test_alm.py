@@ -80,7 +80,7 @@ def _solve_maros(name: str) -> qpsolvers.Solution:
 # Each solved by the augmented Lagrangian path, to qpbenchmark's high accuracy:
 # - CVXQP2_M: P semidefinite with 6968 nonzeros in 1000 x 1000. The lifted
 #   partitioning loop built a dense 1250-row Schur complement per dual step
-#   and did not finish in 10 s; the sparse Newton steps take 0.5 s.
+#   and did not finish in 10 s; the sparse Newton steps take 0.4 s.
 # - GOULDQP2: half the diagonal of P is zero. Its Newton solves need 100-300
 #   steps (a few bounds change per step); with the inner tolerance shrinking
 #   only with a stalled outer residual (5e-2), the iteration gave up and the
@@ -88,9 +88,13 @@ def _solve_maros(name: str) -> qpsolvers.Solution:
 # - QSCSD8: its iterates reach a relative 3e-11, but 50-80 variables sit at a
 #   bound with z = 0 and the polish of their partitions leaves the box; the
 #   crossover's active-set steps on the original problem reach an exact one.
-@pytest.mark.parametrize("name", ["CVXQP2_M", "GOULDQP2", "QSCSD8"])
-def test_maros_problems_solved_by_the_augmented_lagrangian(name):
+@pytest.mark.parametrize(
+    "name, how",
+    [("CVXQP2_M", "exact_polish"), ("GOULDQP2", "exact_polish"), ("QSCSD8", "crossover")],
+)
+def test_maros_problems_solved_by_the_augmented_lagrangian(name, how):
     sol = _solve_maros(name)
+    assert how in sol.extras["safeguards"]
     assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
 
 
@@ -135,7 +139,7 @@ def _perturbed_partition(seed: int):
 
 
 def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
-    from qpsolvers_partition._polish import crossover
+    from qpsolvers_partition._crossover import crossover
     from qpsolvers_partition._validation import normalize
 
     # Active-set steps can cycle or run into a partition without solution:

@@ -82,18 +82,20 @@ def test_indefinite_P():
         solve(qpsolvers.Problem(dense, np.zeros(2)))
 
 
-def test_indefinite_P_with_zero_diagonal_entries():
-    # A zero on the diagonal of a semidefinite P means a zero row; the
-    # eigenvalues are then taken of the other rows only, so this is checked.
-    P = np.array([[0.0, 1e-3, 0.0], [1e-3, 1.0, 0.5], [0.0, 0.5, 1.0]])
-    with pytest.raises(ValueError, match=r"P is not positive semidefinite \(P\[0, 0\] = 0"):
-        solve(qpsolvers.Problem(P, np.zeros(3)))
-    # Zero rows aside, the remaining block is still checked.
+def test_semidefinite_P_with_zero_rows():
+    # Zero rows are left out of the eigenvalue test: the rest decides.
     P = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 2.0], [0.0, 2.0, 1.0]])
     with pytest.raises(ValueError, match="P is not positive semidefinite"):
         solve(qpsolvers.Problem(P, np.zeros(3)))
     P = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 0.5, 1.0]])
     assert solve(qpsolvers.Problem(P, np.zeros(3), lb=-np.ones(3), ub=np.ones(3))).found
+    # A zero diagonal entry beside rounding-level entries is still a
+    # semidefinite P (smallest eigenvalue -1e-34 of 1.5), decided as before.
+    P = np.array([[0.0, 1e-17, 0.0], [1e-17, 1.0, 0.5], [0.0, 0.5, 1.0]])
+    assert solve(qpsolvers.Problem(P, np.zeros(3), lb=-np.ones(3), ub=np.ones(3))).found
+    P[0, 1] = P[1, 0] = 1e-3
+    with pytest.raises(ValueError, match="P is not positive semidefinite"):
+        solve(qpsolvers.Problem(P, np.zeros(3)))
 
 
 def test_singular_P_is_solved():

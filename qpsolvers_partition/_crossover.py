@@ -1,0 +1,87 @@
+"""Crossover: exact active-set steps from a nearly right partition.
+
+The augmented Lagrangian (``_alm``) identifies a partition only
+approximately. At the degenerate faces of LP-like problems its partitions
+are a few bounds away from an exact one, and their polish (``_polish``)
+leaves the box. The steps here move the partition, each checked by an exact
+solve of the original problem's KKT system on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._box import Partition
+from ._kkt import clip_to_box
+from ._polish import solve_on_partition
+from ._residuals import kkt_point, partition_residual
+from ._validation import BoxQP
+
+# Active-set steps per crossover.
+CROSSOVER_STEPS = 50
+
+
+def crossover(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
+) -> tuple | None:
+    """Exact KKT point from a partition a few bounds away: (x, y, partition, residual) or None.
+
+    Primal-dual active-set steps on the original problem, each an exact
+    solve on the partition: when it leaves the box, a step towards it up to
+    the first bound, fixed there; otherwise (or when the partition has no
+    solution) the fixed variables whose multiplier has the wrong sign are
+    freed. At the degenerate faces of LP-like problems (QSCSD8, QGROW15:
+    variables at a bound with z = 0, more free variables than rows and
+    curvature) the partition read off an augmented Lagrangian iterate can
+    be dozens of such steps from an exact one. Stops after
+    ``CROSSOVER_STEPS``, or when a partition repeats (the steps can cycle);
+    the answer counts only when its residual meets ``tol``.
+    """
+    seen = set()
+    x = np.clip(x, qp.lb, qp.ub)
+    for _ in range(CROSSOVER_STEPS):
+        key = (part.lower.tobytes(), part.upper.tobytes())
+        if key in seen:
+            return None
+        seen.add(key)
+        x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
+        solved = solve_on_partition(qp, x, part, y)
+        if solved is not None:
+            inside = clip_to_box(solved[0], qp.lb, qp.ub)
+            if inside is None:
+                x, part = _blocked_step(qp, x, solved[0], part)
+                continue
+            x, y = inside, solved[1]
+            res = partition_residual(qp, x, y, part)
+            if res <= tol:
+                return x, y, part, res
+        # A wrong sign, or no solution on the partition (too many variables
+        # fixed): the multipliers of the last point say which to free.
+        z_box, _ = kkt_point(qp, x, y, ~part.free)
+        movable = qp.lb < qp.ub  # a pinned variable has no wrong sign
+        wrong = movable & ((part.lower & (z_box > 0.0)) | (part.upper & (z_box < 0.0)))
+        if not wrong.any():
+            return None
+        part = Partition(part.lower & ~wrong, part.upper & ~wrong)
+    return None
+
+
+def _blocked_step(qp: BoxQP, x: np.ndarray, target: np.ndarray, part: Partition) -> tuple:
+    """From x (in the box) towards ``target`` until the first bound: (point, partition).
+
+    The variables that reach a bound first are fixed there. Fixing every
+    variable that ends outside the box instead overshoots on a face of
+    solutions: where the system on the partition is singular, its solution
+    is only the one nearest x, and most of those variables belong inside.
+    """
+    d = target - x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d < 0.0, (qp.lb - x) / d, np.where(d > 0.0, (qp.ub - x) / d, np.inf))
+    t = np.where(part.free, np.maximum(t, 0.0), np.inf)
+    step = float(t.min(initial=np.inf))
+    if not np.isfinite(step):  # nothing blocks: the caller sees the partition repeat
+        return x, part
+    blocking = part.free & (t <= step)
+    x = np.clip(x + step * d, qp.lb, qp.ub)
+    low = blocking & (d < 0.0)
+    return x, Partition(part.lower | low, part.upper | (blocking & ~low))
