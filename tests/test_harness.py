@@ -219,3 +219,22 @@ def test_polish_refines_each_row_to_its_rounding_floor():
     assert sol.found
     assert sol.primal_residual() <= 1e-13
     assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def test_exact_gap_sums_the_terms_of_qpsolvers_gap_exactly():
+    from fractions import Fraction
+
+    from comparisons.exact_gap import exact_gap
+
+    # x'Px = 2e8 and q'x = -2e8 + 1e-5: the floating-point sum keeps 1.0e-5
+    # to 3 digits, the exact one (of the same doubles) to all of them.
+    x, q = 1e4, -19999.999999999
+    problem = qpsolvers.Problem(np.array([[2.0]]), np.array([q]), lb=np.zeros(1), ub=np.full(1, x))
+    sol = qpsolvers.Solution(problem)
+    sol.found, sol.x, sol.y, sol.z = True, np.array([x]), np.empty(0), np.empty(0)
+    sol.z_box = np.zeros(1)
+    expected = float(abs(2 * Fraction(x) ** 2 + Fraction(q) * Fraction(x)))
+    assert exact_gap(problem, sol) == expected
+    assert sol.duality_gap() != expected
+    sol.z_box = np.array([1.0])  # at the upper bound: ub * z_box is added
+    assert exact_gap(problem, sol) == float(Fraction(expected) + Fraction(x))
