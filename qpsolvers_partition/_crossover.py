@@ -14,7 +14,7 @@ import numpy as np
 from ._box import Partition
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
-from ._residuals import kkt_point, partition_residual
+from ._residuals import kkt_point, partition_residual, wrong_sign
 from ._validation import BoxQP
 
 # Active-set steps per crossover.
@@ -58,8 +58,7 @@ def crossover(
         # A wrong sign, or no solution on the partition (too many variables
         # fixed): the multipliers of the last point say which to free.
         z_box, _ = kkt_point(qp, x, y, ~part.free)
-        movable = qp.lb < qp.ub  # a pinned variable has no wrong sign
-        wrong = movable & ((part.lower & (z_box > 0.0)) | (part.upper & (z_box < 0.0)))
+        wrong = wrong_sign(qp, part, z_box) > 0.0
         if not wrong.any():
             return None
         part = Partition(part.lower & ~wrong, part.upper & ~wrong)

@@ -57,12 +57,20 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     dual_scale = max(
         1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, qp.A.T @ y, z_box))
     )
+    sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / dual_scale
+    return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
+
+
+def wrong_sign(qp: BoxQP, part: Partition, z_box: np.ndarray) -> np.ndarray:
+    """How far each bound multiplier is on the wrong side of 0 (0 where right).
+
+    z_box must be <= 0 at a lower bound and >= 0 at an upper one; a pinned
+    variable (lb = ub) takes either sign.
+    """
     movable = qp.lb < qp.ub
-    wrong = np.where(part.lower & movable, np.maximum(z_box, 0.0), 0.0) + np.where(
+    return np.where(part.lower & movable, np.maximum(z_box, 0.0), 0.0) + np.where(
         part.upper & movable, np.maximum(-z_box, 0.0), 0.0
     )
-    sign = float(np.max(wrong, initial=0.0)) / dual_scale
-    return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
 
 
 def _terms(qp: BoxQP, x, y, fixed, residual, absAx, ATy) -> tuple:
