@@ -363,7 +363,7 @@ def _subproblem(
     work: BoxQP, lift: Lift, rho: float, anchor: np.ndarray, delta: float, y_anchor: np.ndarray
 ) -> BoxQP:
     """Proximal terms rho/2 |(x, w) - anchor|^2 and delta/2 |y - y_anchor|^2."""
-    sub = _shifted(work, rho, anchor)
+    sub = shifted(work, rho, anchor)
     diag, q = sub.diag.copy(), sub.q.copy()
     diag[lift.slacks] = 1.0 / delta
     q[lift.slacks] = y_anchor
@@ -396,7 +396,7 @@ def _curvature_scale(qp: BoxQP) -> float:
     return top if top > 0.0 else 1.0
 
 
-def _shifted(qp: BoxQP, rho: float, anchor: np.ndarray) -> BoxQP:
+def shifted(qp: BoxQP, rho: float, anchor: np.ndarray) -> BoxQP:
     """The strictly convex subproblem: P + rho I and q - rho anchor."""
     q = qp.q - rho * anchor
     if qp.diag is not None:

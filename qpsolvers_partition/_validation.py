@@ -24,6 +24,11 @@ Matrix = np.ndarray | spa.spmatrix | spa.sparray
 SYMMETRY_TOL = 1e-12
 # Eigenvalues below this fraction of the largest one make P singular.
 SINGULAR_TOL = 1e-13
+# A smallest eigenvalue down to -NONCONVEX_TOL of the largest makes P weakly
+# nonconvex: solved with a convexity certificate (``_weakly_convex.py``),
+# not refused. Data rounded to six significant digits is indefinite at this
+# level: VALUES (Maros-Meszaros, a truncated Gaussian kernel) has -1.2e-6.
+NONCONVEX_TOL = 1e-5
 # A diagonal entry is data, not a computed eigenvalue: only one below this
 # fraction of the largest (or zero) makes P singular. The dual iteration works
 # with 1/p_j exactly; measured: curvatures 1e-8..1e8 (cond 1e16) solve on the
@@ -51,6 +56,9 @@ class BoxQP:
     singular :
         Whether P is only positive semidefinite (some directions without
         curvature): such problems go through the proximal outer loop.
+    nonconvexity :
+        ``-lambda_min(P)`` when P is weakly nonconvex (see ``NONCONVEX_TOL``),
+        else 0: such problems go through ``_weakly_convex``.
     ineq :
         When the caller gave G x <= h: the problem is the lifted one in
         (x, s) (see ``_inequalities.py``) and this says how to map back.
@@ -67,6 +75,7 @@ class BoxQP:
     has_ub: bool
     singular: bool = False
     ineq: Inequalities | None = None
+    nonconvexity: float = 0.0
 
     @property
     def n(self) -> int:
@@ -147,7 +156,7 @@ def _stored_offdiagonal_nonzero(P: spa.csr_matrix) -> bool:
     return bool(P.data[P.indices != rows].any())
 
 
-def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool, float]:
     """Split P into its diagonal (when diagonal) or a symmetric matrix.
 
     A sparse P that is definite stays sparse (CSC); any other P is returned
@@ -159,8 +168,9 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
     Returns
     -------
     :
-        ``(diag, dense, singular)``: one of the first two is ``None``;
-        ``singular`` tells a semidefinite P from a definite one.
+        ``(diag, dense, singular, nonconvexity)``: one of the first two is
+        ``None``; ``singular`` tells a semidefinite P from a definite one,
+        ``nonconvexity`` is ``-lambda_min(P)`` for a weakly nonconvex P, else 0.
     """
     if spa.issparse(P):
         _check_finite(P.data, "P")
@@ -170,7 +180,7 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
         # semidefinite or doubtful one gets the dense analysis below.
         definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
         if definite is not None:
-            return None, definite, False
+            return None, definite, False, 0.0
         P = P.toarray()
     if not _offdiagonal_nonzero(P):
         return _diagonal_curvature(P.diagonal().copy())
@@ -183,43 +193,57 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
             "symmetric part (P + P.T) / 2, which has the same objective"
         )
     P = 0.5 * (P + P.T)
-    return None, P, _singular_dense(P)
+    return None, P, *_singular_dense(P)
 
 
-def _singular(eig: np.ndarray, tol: float = SINGULAR_TOL) -> bool:
-    """Whether the eigenvalues ``eig`` make P singular; raise when P is indefinite.
+def _definiteness(eig: np.ndarray) -> tuple[bool, float]:
+    """``(singular, nonconvexity)`` of a P with eigenvalues ``eig``; raise when too indefinite.
 
     Eigenvalues within ``SINGULAR_TOL`` of zero, relative to the largest, are
     rounding noise of a semidefinite P (the proximal subproblems add a shift
-    far larger); anything more negative is a non-convex problem.
+    far larger); down to ``-NONCONVEX_TOL`` P is weakly nonconvex; anything
+    more negative is refused.
     """
-    return _singular_range(float(eig.min(initial=1.0)), float(eig.max(initial=0.0)), tol)
+    low, high = float(eig.min(initial=1.0)), float(eig.max(initial=0.0))
+    top = max(abs(low), high, 1e-300)
+    if low < -SINGULAR_TOL * top:
+        _refuse_indefinite(low, top, NONCONVEX_TOL)
+        return False, -low
+    return _singular_range(low, high, SINGULAR_TOL), 0.0
 
 
 def _singular_range(low: float, high: float, tol: float) -> bool:
-    """:func:`_singular` from the smallest and the largest eigenvalue."""
+    """Whether P is singular from its smallest and largest eigenvalue; raise when indefinite."""
     top = max(abs(low), high, 1e-300)
-    if low < -SINGULAR_TOL * top:
-        raise ValueError(
-            f"P is not positive semidefinite (eigenvalue {low:.3g}); the problem is not convex"
-        )
+    _refuse_indefinite(low, top, SINGULAR_TOL)
     return low <= tol * top
 
 
-def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool]:
-    """The analysis of a diagonal P: finite entries, then definite or semidefinite."""
+def _refuse_indefinite(low: float, top: float, allowed: float) -> None:
+    if low < -allowed * top:
+        raise ValueError(
+            f"P is not positive semidefinite (eigenvalue {low:.3g} of {top:.3g}, beyond "
+            f"{allowed:.0e} of the largest); the problem is not convex"
+        )
+
+
+def _diagonal_curvature(diag: np.ndarray) -> tuple[np.ndarray, None, bool, float]:
+    """The analysis of a diagonal P: finite entries, then definite or semidefinite.
+
+    A negative diagonal entry is data, not a rounded eigenvalue: refused.
+    """
     if diag.size == 0:
-        return diag, None, False
+        return diag, None, False, 0.0
     if _lean is not None:
         low, high = _lean.extremes(diag)
     else:  # min and max propagate NaN
         low, high = float(diag.min()), float(diag.max())
     if not (math.isfinite(low) and math.isfinite(high)):
         raise ValueError("P contains NaN or infinite entries")
-    return diag, None, _singular_range(low, high, DIAGONAL_SINGULAR_TOL)
+    return diag, None, _singular_range(low, high, DIAGONAL_SINGULAR_TOL), 0.0
 
 
-def _singular_dense(P: np.ndarray) -> bool:
+def _singular_dense(P: np.ndarray) -> tuple[bool, float]:
     """Cholesky with a condition estimate; eigenvalues only when in doubt.
 
     Rows that are exactly zero (variables without curvature) only add zero
@@ -232,13 +256,12 @@ def _singular_dense(P: np.ndarray) -> bool:
         anorm = np.abs(P).sum(axis=0).max()
         rcond, info = lapack.dpocon(factor, anorm, uplo="L")
         if info == 0 and rcond > SINGULAR_TOL:
-            return False
+            return False, 0.0
     zero = ~P.any(axis=1)
     if zero.any():
         curved = np.flatnonzero(~zero)
-        _singular(np.linalg.eigvalsh(P[np.ix_(curved, curved)]))
-        return True
-    return _singular(np.linalg.eigvalsh(P))
+        return True, _definiteness(np.linalg.eigvalsh(P[np.ix_(curved, curved)]))[1]
+    return _definiteness(np.linalg.eigvalsh(P))
 
 
 def normalize(
@@ -246,7 +269,7 @@ def normalize(
 ) -> BoxQP:
     """Check the arguments of a QP and return its canonical form.
 
-    ``curvature`` is ``(qp.diag, qp.P, qp.singular)`` of an earlier result for
+    ``curvature`` is ``(qp.diag, qp.P, qp.singular, qp.nonconvexity)`` of an earlier result for
     the very same P: the analysis of P (an O(n^2) scan when it is dense) is
     then skipped.
 
@@ -281,8 +304,9 @@ def normalize(
     fused = _lean is not None and isinstance(A, np.ndarray) and A.flags.c_contiguous
     if not (fused and _lean.vectors_valid(q, b, lb_, ub_, A)):
         _check_vectors(q, A, b, lb_, ub_)
-    diag, dense, singular = _curvature(P) if curvature is None else curvature
-    qp = BoxQP(diag, dense, q, A, b, lb_, ub_, lb is not None, ub is not None, singular)
+    diag, dense, singular, nonconvexity = _curvature(P) if curvature is None else curvature
+    given = (lb is not None, ub is not None)
+    qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)
     return qp if G is None else _lift(qp, G, h)
 
 
@@ -329,6 +353,7 @@ def _lift(qp: BoxQP, G, h) -> BoxQP:
         qp.has_ub,
         singular=qp.singular or p > 0,
         ineq=Inequalities(G, h, kept, n),
+        nonconvexity=qp.nonconvexity,
     )
 
 

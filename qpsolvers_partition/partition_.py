@@ -26,6 +26,7 @@ from ._inequalities import lift_point, row_multipliers
 from ._proximal import solve_proximal
 from ._residuals import kkt_point
 from ._validation import BoxQP, normalize
+from ._weakly_convex import solve_weakly_convex
 
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
@@ -104,7 +105,7 @@ def solve_with_curvature(
         )
     qp = normalize(*problem.unpack(), curvature=curvature)
     if curvature is None and qp.ineq is None:
-        curvature = (qp.diag, qp.P, qp.singular)
+        curvature = (qp.diag, qp.P, qp.singular, qp.nonconvexity)
     if seed is None or qp.ineq is not None:
         seed = _seed(qp, initvals, active_set)
     else:
@@ -113,7 +114,9 @@ def solve_with_curvature(
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
     try:
-        if qp.singular:
+        if qp.nonconvexity:
+            result, info = solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
+        elif qp.singular:
             result, info = solve_proximal(qp, options, seed, _anchor(qp, initvals))
         else:
             result, info = solve_dual(qp, options, seed), {}

@@ -162,8 +162,9 @@ def test_linear_program_16x11_matches_highs():
     assert abs(problem.q @ sol.x - problem.q @ peer.x) <= 1e-12 * max(1.0, abs(problem.q @ peer.x))
 
 
-def test_slightly_indefinite_P_is_a_clear_error():
-    # VALUES (Maros-Meszaros) has an eigenvalue of -1.3e-5.
-    P = np.diag([1.0, -1.3e-5, 1.0])
+def test_a_negative_diagonal_entry_is_a_clear_error():
+    # An entry of a diagonal P is data, not a rounded eigenvalue: no weakly
+    # nonconvex treatment (test_weakly_convex) for it.
+    P = np.diag([1.0, -1.3e-7, 1.0])
     with pytest.raises(ValueError, match="not positive semidefinite"):
         solve(qpsolvers.Problem(P, np.zeros(3)))

@@ -93,7 +93,10 @@ def test_semidefinite_P_with_zero_rows():
     # semidefinite P (smallest eigenvalue -1e-34 of 1.5), decided as before.
     P = np.array([[0.0, 1e-17, 0.0], [1e-17, 1.0, 0.5], [0.0, 0.5, 1.0]])
     assert solve(qpsolvers.Problem(P, np.zeros(3), lb=-np.ones(3), ub=np.ones(3))).found
-    P[0, 1] = P[1, 0] = 1e-3
+    # Coupled to the others, the zero diagonal entry makes P indefinite: at
+    # 1e-3 only weakly (eigenvalue -6.7e-7, see test_weakly_convex), at 0.1
+    # beyond NONCONVEX_TOL.
+    P[0, 1] = P[1, 0] = 0.1
     with pytest.raises(ValueError, match="P is not positive semidefinite"):
         solve(qpsolvers.Problem(P, np.zeros(3)))
 
