@@ -170,18 +170,29 @@ def report_motion(n_frames: int, names) -> None:
 
     print(f"\n== 3. Smooth 100 Hz motion, 508 muscles x 30 torques, {n_frames} frames")
     frames = motion(n_frames)
-    cold_t, warm_t, iterations = [], [], [[], []]
-    warm_solver = PartitionSolver()
+    # Each pass runs the frames back to back, as a real-time loop would and
+    # as the peers are timed below (a mean over a back-to-back pass); until
+    # session 6 cold and warm solves alternated frame by frame.
+    cold_t, cold_x, iterations = [], [], [[], []]
     for problem in frames:
         start = time.perf_counter()
         cold = qpsolvers.solve_problem(problem, solver="partition")
         cold_t.append(time.perf_counter() - start)
+        assert cold.found
+        cold_x.append(cold.x)
+        iterations[0].append(cold.extras["iterations"])
+    warm_solver = PartitionSolver()
+    warm_t, warm_x = [], []
+    pass_start = time.perf_counter()
+    for problem in frames:
         start = time.perf_counter()
         warm = warm_solver.solve(problem)
         warm_t.append(time.perf_counter() - start)
-        assert cold.found and warm.found and np.abs(cold.x - warm.x).max() <= 1e-9
-        iterations[0].append(cold.extras["iterations"])
+        warm_x.append(warm.x if warm.found else None)
         iterations[1].append(warm.extras["iterations"])
+    warm_pass = (time.perf_counter() - pass_start) / n_frames
+    for x_cold, x_warm in zip(cold_x, warm_x, strict=True):
+        assert x_warm is not None and np.abs(x_cold - x_warm).max() <= 1e-9
     peers = {}
     for name in (n for n in names if n != "partition"):
         sample = frames[:: max(1, n_frames // 10)]
@@ -196,11 +207,12 @@ def report_motion(n_frames: int, names) -> None:
     print(
         f"cold {1e3 * cold_med:.3f} ms/frame (median {np.median(iterations[0]):.0f} iterations), "
         f"warm {1e3 * warm_med:.3f} ms/frame (median {np.median(iterations[1]):.0f} iterations): "
-        f"warm is {cold_med / warm_med:.2f}x faster; {1.0 / warm_med:.0f} frames/s"
+        f"warm is {cold_med / warm_med:.2f}x faster (medians)"
     )
     print(
-        f"fastest peer {fastest_name} {1e3 * peers[fastest_name]:.3f} ms/frame: warm partition "
-        f"throughput is {peers[fastest_name] / warm_med:.1f}x; "
+        f"warm pass {1e3 * warm_pass:.3f} ms/frame, {1.0 / warm_pass:.0f} frames/s; fastest peer "
+        f"{fastest_name} {1e3 * peers[fastest_name]:.3f} ms/frame: warm partition throughput "
+        f"is {peers[fastest_name] / warm_pass:.1f}x (means of back-to-back passes); "
         + "  ".join(f"{n} {1e3 * t:.2f} ms" for n, t in peers.items())
     )
 

@@ -107,6 +107,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     """
     P, A, D, E = _equilibrated(spa.csc_matrix(qp.P), spa.csc_matrix(qp.A))
     n, m = qp.n, qp.m
+    system = NewtonSystem(P, A)
     original = qp
     qp = dataclasses.replace(qp, P=None, q=D * qp.q, A=A, b=E * qp.b, lb=qp.lb / D, ub=qp.ub / D)
     scale = max(float(np.abs(P.diagonal()).max(initial=0.0)), 1.0)
@@ -124,7 +125,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     crossings = 0
     for k in range(1, MAX_OUTER + 1):
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
-        x, steps = _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit)
+        x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
         if x is None:
             return None
         newton += steps
@@ -189,8 +190,9 @@ def _found(accepted: tuple, newton: int) -> Result:
     return Result("optimal", x, y, newton, part, ["alm", how], residual=pres)
 
 
-def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit: int):
+def _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit: int):
     """Semismooth Newton with exact line search on phi; (x, Newton steps) or (None, steps)."""
+    P, A = system.P, system.A
     anchor = x.copy()
     for step in range(limit):
         rows = A @ x - qp.b
@@ -204,7 +206,7 @@ def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit: int):
         if float(np.abs(grad).max(initial=0.0)) <= inner_tol * size:
             return x, step
         active = (w < qp.lb) | (w > qp.ub)
-        d = _newton_direction(P, A, rho + tau * active, sigma, grad)
+        d = system.direction(rho + tau * active, sigma, grad)
         if d is None or not np.isfinite(d).all():
             return None, step
         Ad = A @ d
@@ -213,19 +215,41 @@ def _minimise(qp, P, A, x, y, z, sigma, tau, rho, inner_tol, limit: int):
     return x, limit
 
 
-def _newton_direction(P, A, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
-    """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0]."""
-    n, m = grad.shape[0], sigma.shape[0]
-    K = spa.bmat([[P + spa.diags(shift), A.T], [A, spa.diags(-1.0 / sigma)]], format="csc")
-    try:
-        # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
-        lu = spla.splu(
-            K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
-        sol = lu.solve(np.concatenate([-grad, np.zeros(m)]))
-    except RuntimeError:  # exactly singular
-        return None
-    return sol[:n]
+class NewtonSystem:
+    """The matrices [[P + diag(shift), A'], [A, -diag(1/sigma)]] of the Newton steps.
+
+    Only the diagonal changes from step to step: its pattern is built once
+    (with every diagonal entry stored) and each step writes the diagonal
+    values in place. Assembling the matrix anew took 40% of a step (2.3 ms
+    of 5.6 ms on QBANDM).
+    """
+
+    def __init__(self, P, A):
+        n, m = P.shape[0], A.shape[0]
+        self.P, self.A = P, A
+        # P + I: P's diagonal is >= 0 (semidefinite), so no entry cancels.
+        pattern = spa.bmat([[P + spa.eye(n), A.T], [A, -spa.eye(m)]], format="csc")
+        pattern.sort_indices()
+        rows, columns = pattern.indices, np.repeat(np.arange(n + m), np.diff(pattern.indptr))
+        self.diagonal = np.flatnonzero(rows == columns)
+        self.base = pattern.data.copy()
+        self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
+        self.pattern = pattern
+
+    def direction(self, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
+        """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0], or None."""
+        n, m = grad.shape[0], sigma.shape[0]
+        data = self.base.copy()
+        data[self.diagonal] += np.concatenate([shift, -1.0 / sigma])
+        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr), shape=(n + m, n + m))
+        try:
+            # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
+            symmetric = {"SymmetricMode": True}
+            lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=symmetric)
+            sol = lu.solve(np.concatenate([-grad, np.zeros(m)]))
+        except RuntimeError:  # exactly singular
+            return None
+        return sol[:n]
 
 
 def _exact_step(w, d, lb, ub, tau: float, slope: float, curvature: float) -> float:
