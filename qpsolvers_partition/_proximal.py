@@ -174,7 +174,7 @@ def solve_proximal(
                     return _done(px, py, candidate, inner, k, safeguards, pres), info
         if converged:
             return _done(*point, inner, k, safeguards, res), info
-        ray = _recession_direction(qp, (x - anchor)[: qp.n])
+        ray = recession_direction(qp, (x - anchor)[: qp.n])
         if ray is not None:
             return Result(
                 "dual_infeasible", None, None, inner, None, sorted(safeguards), ray
@@ -406,7 +406,7 @@ def shifted(qp: BoxQP, rho: float, anchor: np.ndarray) -> BoxQP:
     return dataclasses.replace(qp, P=P, q=q, singular=False)
 
 
-def _recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
+def recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
     """d scaled to unit max-norm if it proves the problem unbounded below, else None.
 
     A direction with Pd = 0, Ad = 0, q'd < 0 that no finite bound stops

@@ -13,27 +13,31 @@ along the iterates, whose fixed points are the KKT points of the given
 problem. Each iterate's partition is polished on the given problem
 (``_polish.polish``).
 
-*Acceptance.* A polished (x, y) meeting ``Settings.tol`` is returned only
-when two checks pass:
+*Escape.* At a polished (x, y) meeting ``Settings.tol``, P restricted to
+the face of the variables inside the box, {d : d_i = 0 unless x_i is free
+and not within ``NEAR_BOUND`` of a bound, A d = 0}, is checked for an
+eigenvalue below -``SINGULAR_TOL`` of the largest. At such a saddle point
+f falls as t^2 along the eigenvector d: the iteration restarts from the
+farthest point of the box along it (none: unbounded, status
+``dual_infeasible``, d the certificate). Where the box blocks d at once
+the certificate below decides.
 
-1. *No negative curvature on its face*: P restricted to the directions
-   {d : d_i = 0 on fixed variables, A d = 0} has no eigenvalue below
-   -``SINGULAR_TOL`` of the largest. At a saddle point of its face f falls
-   along the eigenvector d: the iteration restarts from the farthest point
-   of the box along it (none: unbounded, status ``dual_infeasible``).
-2. *The convexification*: with x_hat = x / |x|, the matrix
-   E = eps (I - x_hat x_hat') makes P + E positive semidefinite for
-   eps = max(0, -lambda_min(M)), M = P - P x x' P / (x' P x), and
-   eps <= ``NONCONVEX_TOL`` of the largest eigenvalue of P. As E x = 0, the
-   residuals of (x, y, z) are the same for P + E as for P, so x is a global
-   minimiser of the *convex* problem with P + E, a change of eps in 2-norm.
-   (For v = a x_hat + w, w orthogonal to x_hat, the smallest v'Pv over a is
-   w'Mw.) The given problem's global minimum can be lower by at most
-   eps/2 max |x'|^2 over feasible x': nonconvex QP is NP-hard, and that is
-   not certified.
+*Acceptance*, the convexification: with x_hat = x / |x|, the matrix
+E = eps (I - x_hat x_hat') makes P + E positive semidefinite for
+eps = max(0, -lambda_min(M)), M = P - P x x' P / (x' P x), and an answer is
+returned only with eps <= ``NONCONVEX_TOL`` of the largest eigenvalue of P.
+As E x = 0, the residuals of (x, y, z) are the same for P + E as for P, so
+x is a global minimiser of the *convex* problem with P + E, a change of eps
+in 2-norm. (For v = a x_hat + w, w orthogonal to x_hat, the smallest v'Pv
+over a is w'Mw; at x = 0, E = eps I.) The given problem's global minimum
+can be lower by at most eps/2 max |x'|^2 over feasible x': nonconvex QP is
+NP-hard, and that is not certified. At degenerate points (q = 0 and x = 0,
+or a stationary vertex) answers are seen to be such local minima.
 
-eps is returned as ``extras["convexification"]``. A problem with no answer
-passing both checks ends ``found=False`` with status ``nonconvex``.
+eps is returned as ``extras["convexification"]``. Iterates that stop
+without an answer end ``found=False`` with status ``nonconvex``, or
+``max_iter``; a step of negative curvature (or Pd = 0, q'd < 0) that no
+bound stops, ``dual_infeasible``.
 """
 
 from __future__ import annotations
@@ -44,8 +48,8 @@ import scipy.sparse as spa
 
 from ._active_set import Result, Settings, solve_dual
 from ._box import Partition
-from ._polish import polish
-from ._proximal import shifted
+from ._polish import NEAR_BOUND, polish
+from ._proximal import RAY_TOL, recession_direction, shifted
 from ._residuals import partition_residual
 from ._validation import NONCONVEX_TOL, SINGULAR_TOL, BoxQP
 
@@ -97,26 +101,60 @@ def solve_weakly_convex(
         point = _kkt_point(qp, sub, settings.tol)
         if point is not None:
             x, y, res = point
-            low, d = face_curvature(P, qp.A, part.free)
-            if low >= -SINGULAR_TOL * top:
-                eps = convexification(P, x)
-                if eps <= NONCONVEX_TOL * top:
-                    result = Result("optimal", x, y, inner, part, ["weakly_convex"], residual=res)
-                    return result, {**info, "convexification": eps}
-            else:
+            # Free variables within rounding of a bound (z = 0) block a step
+            # at once: the face is that of the variables inside the box.
+            near = NEAR_BOUND * max(1.0, float(np.abs(x).max(initial=0.0)))
+            inside = part.free & (x > qp.lb + near) & (x < qp.ub - near)
+            low, d = face_curvature(P, qp.A, inside)
+            if low < -SINGULAR_TOL * top:
                 # A saddle point of its face: f falls as t^2 along d, to the box.
                 t = _longest_step(qp, x, d)
                 if not np.isfinite(t):
-                    return Result("dual_infeasible", None, None, inner, None, certificate=d), info
-                anchor, part = x + t * d, None
-                continue
+                    ray = np.sign(t) * d / np.abs(d).max()
+                    failed = Result("dual_infeasible", None, None, inner, None, certificate=ray)
+                    return failed, info
+                if abs(t) * np.abs(d).max() > near:
+                    anchor, part = x + t * d, None
+                    continue
+            # No escape (or none needed): the certificate decides.
+            eps = convexification(P, x)
+            if eps <= NONCONVEX_TOL * top:
+                result = Result("optimal", x, y, inner, part, ["weakly_convex"], residual=res)
+                return result, {**info, "convexification": eps}
+        step = sub.x - anchor
+        ray = _unbounded_along(qp, step, top)
+        if ray is not None:
+            return Result("dual_infeasible", None, None, inner, None, certificate=ray), info
         scale = max(1.0, float(np.abs(sub.x).max(initial=0.0)))
-        if np.abs(sub.x - anchor).max(initial=0.0) <= STATIONARY * scale:
+        if np.abs(step).max(initial=0.0) <= STATIONARY * scale:
             status = "nonconvex"
             break
         anchor = sub.x
         tau = max(floor, tau / PROX_DECREASE)
     return Result(status, None, None, inner, None), info
+
+
+def _unbounded_along(qp: BoxQP, d: np.ndarray, top: float) -> np.ndarray | None:
+    """d (unit max-norm) if f falls without limit along it from any feasible point, else None.
+
+    Either d is a ray of the convex kind (Pd = 0, q'd < 0: ``_proximal``'s
+    test) or of negative curvature, d'Pd < 0 beyond rounding, with Ad = 0 and
+    no finite bound in its way (the iterates run off along it).
+    """
+    ray = recession_direction(qp, d)
+    if ray is not None:
+        return ray
+    size = float(np.abs(d).max(initial=0.0))
+    if not np.isfinite(size) or size == 0.0:
+        return None
+    d = d / size
+    if float(d @ (qp.P @ d)) >= -SINGULAR_TOL * top * float(d @ d):
+        return None
+    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    if (np.abs(qp.A @ d) > RAY_TOL * (absA @ np.ones(qp.n))).any():
+        return None
+    blocked = (np.isfinite(qp.lb) & (d < -RAY_TOL)) | (np.isfinite(qp.ub) & (d > RAY_TOL))
+    return None if blocked.any() else d
 
 
 def _kkt_point(qp: BoxQP, sub: Result, tol: float) -> tuple | None:
@@ -161,14 +199,18 @@ def _longest_step(qp: BoxQP, x: np.ndarray, d: np.ndarray) -> float:
 def convexification(P: np.ndarray, x: np.ndarray) -> float:
     """The smallest eps with P + eps (I - x x'/|x|^2) positive semidefinite (inf if none).
 
-    Zero curvature along x (x'Px = 0 with Px = 0, as at x = 0) leaves M = P.
+    Zero curvature along x (x'Px = 0 with Px = 0) leaves M = P; at x = 0,
+    where I - x x'/|x|^2 is undefined, eps I serves (Ex = 0 all the same).
     """
     Px = P @ x
     curvature = float(x @ Px)
     if curvature > 0.0:
-        M = P - np.outer(Px, Px) / curvature
+        u = Px / np.sqrt(curvature)  # M = P - uu', without squaring Px
+        M = P - np.outer(u, u)
     elif not Px.any():
         M = P
     else:
+        return np.inf
+    if not np.isfinite(M).all():
         return np.inf
     return max(0.0, -float(np.linalg.eigvalsh(M).min(initial=0.0)))

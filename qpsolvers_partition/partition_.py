@@ -43,7 +43,9 @@ def partition_solve_problem(
     ----------
     problem :
         Quadratic program to solve: ``P`` positive semidefinite (dense or
-        scipy.sparse; a diagonal ``P`` takes the Schur-complement fast path),
+        scipy.sparse; a diagonal ``P`` takes the Schur-complement fast path;
+        a weakly nonconvex one, eigenvalues down to -1e-5 of the largest,
+        is solved with a convexity certificate, see ``_weakly_convex``),
         inequalities ``G x <= h``, equality constraints ``A x = b`` and
         bounds ``lb <= x <= ub``, each optional.
     initvals :
@@ -61,12 +63,14 @@ def partition_solve_problem(
     :
         Solution with ``x``, ``y``, ``z``, ``z_box``, ``obj``, ``found`` and
         ``extras``: ``status`` (``optimal``, ``primal_infeasible``,
-        ``dual_infeasible``, ``max_iter`` or ``stalled``), ``iterations``,
+        ``dual_infeasible``, ``max_iter``, ``stalled`` or ``nonconvex``), ``iterations``,
         ``active_set``, ``kkt`` (absolute and relative residuals),
         ``safeguards``, ``proximal_iterations`` and ``rho`` (singular P or
         G only) and, when infeasible, ``certificate``: a vector ``w`` with
         ``min_{lb<=x<=ub} w'Ax > w'b``, or when unbounded a direction ``d``
-        with ``Pd = 0, Ad = 0, q'd < 0`` that no bound stops.
+        with ``Pd = 0, Ad = 0, q'd < 0`` (or, for a weakly nonconvex P,
+        ``d'Pd < 0, Ad = 0``) that no bound stops; ``convexification`` for
+        a weakly nonconvex P.
 
     Raises
     ------

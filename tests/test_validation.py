@@ -94,7 +94,7 @@ def test_semidefinite_P_with_zero_rows():
     P = np.array([[0.0, 1e-17, 0.0], [1e-17, 1.0, 0.5], [0.0, 0.5, 1.0]])
     assert solve(qpsolvers.Problem(P, np.zeros(3), lb=-np.ones(3), ub=np.ones(3))).found
     # Coupled to the others, the zero diagonal entry makes P indefinite: at
-    # 1e-3 only weakly (eigenvalue -6.7e-7, see test_weakly_convex), at 0.1
+    # 1e-3 only weakly (eigenvalue -1.3e-6, see test_weakly_convex), at 0.1
     # beyond NONCONVEX_TOL.
     P[0, 1] = P[1, 0] = 0.1
     with pytest.raises(ValueError, match="P is not positive semidefinite"):
