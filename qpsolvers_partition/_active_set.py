@@ -345,6 +345,12 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
     steps = 0 if lean is None else lean.steps
     if lean is not None:
         safeguards += lean.safeguards
+    # Whether S is singular with every variable free but the pinned ones: A
+    # then has dependent rows, and every later S (a sum of fewer of the same
+    # terms, so no larger) is singular too, which a Cholesky need not be
+    # tried to show. STCQP1 (2052 rows, rank-deficient) spent half of each
+    # step on that failed Cholesky.
+    dependent_rows = False
     if steps == 0:
         # First step: the KKT solution of the seeded partition (all free when cold).
         S = dual.curv.schur(start.point)
@@ -352,6 +358,7 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if reduced is None:
             safeguards.append("singular_schur")
             reduced = factor_shifted(S, PROX_MU_START * _top(S))
+            dependent_rows = bool(np.array_equal(start.point.partition.free, ~dual.curv.pinned))
         it = dual.evaluate(reduced.newton_step(start.g), seed)
     else:
         it = dual.evaluate(lean.y)
@@ -406,7 +413,8 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if k == settings.max_iter:
             break
         S = dual.curv.schur(it.point)
-        reduced, factored = factor_reduced(S, int(free.sum())), free
+        reduced = None if dependent_rows else factor_reduced(S, int(free.sum()))
+        factored = free
         if reduced is not None:
             if prox is not None:  # a nonsingular piece: plain Newton again
                 prox = None

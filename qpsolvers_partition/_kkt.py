@@ -149,7 +149,9 @@ def _factor_plus(S, mu: float):
     """The factor of S + mu I (dense or sparse, as S), or None when it fails."""
     if not isinstance(S, np.ndarray):
         return S.shifted(mu)
-    factor = cholesky(S + mu * np.eye(S.shape[0]))
+    shifted = S.copy()  # not S + mu I: an identity of S's size costs as much again
+    shifted[np.diag_indices_from(shifted)] += mu
+    factor = cholesky(shifted)
     return None if factor is None else ReducedSystem(factor, mu)
 
 
