@@ -68,6 +68,9 @@ CERTIFICATE_EVERY = 8
 # A converged iterate whose residual is still above this fraction of the row
 # tolerance gets one more Newton step (see :func:`_refined`).
 REFINE_ABOVE = 1e-2
+# The fraction of the scale of a singular S (with every variable free) below
+# which a later S is given the plain Cholesky again (see ``dependent_rows``).
+DEPENDENT_SCALE = 0.5
 # Shift of a singular S for that step, relative to its largest diagonal entry.
 REFINE_SHIFT = 1e-6
 
@@ -345,12 +348,15 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
     steps = 0 if lean is None else lean.steps
     if lean is not None:
         safeguards += lean.safeguards
-    # Whether S is singular with every variable free but the pinned ones: A
-    # then has dependent rows, and every later S (a sum of fewer of the same
-    # terms, so no larger) is singular too, which a Cholesky need not be
-    # tried to show. STCQP1 (2052 rows, rank-deficient) spent half of each
-    # step on that failed Cholesky.
-    dependent_rows = False
+    # The largest diagonal entry of S when S is singular with every variable
+    # free but the pinned ones (else 0): A then has dependent rows, and every
+    # later S, a sum of fewer of the same terms, so no larger, is singular
+    # too, as long as the rank test's scale (the largest diagonal entry) has
+    # not dropped: the plain Cholesky is then not tried. STCQP1 (2052 rows,
+    # rank-deficient) spent half of each step on that failed Cholesky. A
+    # badly scaled column leaving the free set lowers the scale, and S may
+    # then pass the test (seen: 5 steps instead of 1 with a column of 1e8).
+    dependent_rows = 0.0
     if steps == 0:
         # First step: the KKT solution of the seeded partition (all free when cold).
         S = dual.curv.schur(start.point)
@@ -358,7 +364,8 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if reduced is None:
             safeguards.append("singular_schur")
             reduced = factor_shifted(S, PROX_MU_START * _top(S))
-            dependent_rows = bool(np.array_equal(start.point.partition.free, ~dual.curv.pinned))
+            if np.array_equal(start.point.partition.free, ~dual.curv.pinned):
+                dependent_rows = _top(S)
         it = dual.evaluate(reduced.newton_step(start.g), seed)
     else:
         it = dual.evaluate(lean.y)
@@ -413,7 +420,8 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
         if k == settings.max_iter:
             break
         S = dual.curv.schur(it.point)
-        reduced = None if dependent_rows else factor_reduced(S, int(free.sum()))
+        singular = dependent_rows > 0.0 and _top(S) >= DEPENDENT_SCALE * dependent_rows
+        reduced = None if singular else factor_reduced(S, int(free.sum()))
         factored = free
         if reduced is not None:
             if prox is not None:  # a nonsingular piece: plain Newton again
