@@ -89,8 +89,10 @@ STALL_ITERATIONS = 5
 EXACT = 1e-14
 EXTRA_ITERATIONS = 3
 # Crossovers (``_crossover.crossover``, up to 50 exact solves each) per solve:
-# once the residual is below POLISH_BELOW and no polish meets tol.
-CROSSINGS = 2
+# once the residual is below POLISH_BELOW and no polish meets tol. QSCSD8's
+# iterates, rounded one way, needed a third (at a residual of 3e-11); with
+# two, the augmented Lagrangian gave up and the fallback took 15 s, not 5.
+CROSSINGS = 4
 
 
 def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
@@ -218,10 +220,14 @@ def _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit: int):
 class NewtonSystem:
     """The matrices [[P + diag(shift), A'], [A, -diag(1/sigma)]] of the Newton steps.
 
-    Only the diagonal changes from step to step: its pattern is built once
-    (with every diagonal entry stored) and each step writes the diagonal
-    values in place. Assembling the matrix anew took 40% of a step (2.3 ms
-    of 5.6 ms on QBANDM).
+    Only the diagonal changes from step to step, so the structure is worked
+    out once: the pattern (every diagonal entry stored), and the symmetric
+    fill-reducing order that SuperLU's first factorisation chose, which
+    later steps reuse. Measured on QBANDM, a step's assembly by ``bmat``
+    took 2.3 ms of 5.6, and the order half of each 3.6 ms LU. The factors
+    then round differently from fresh ones: that changed which of QGROW7,
+    15 and 22 pass qpsolvers' gap test (see docs/results_maros.md), and
+    QSCSD8's partition then needed its third crossover (``CROSSINGS``).
     """
 
     def __init__(self, P, A):
@@ -235,21 +241,46 @@ class NewtonSystem:
         self.base = pattern.data.copy()
         self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
         self.pattern = pattern
+        # Once known: the order, and where each entry of the reordered matrix comes from.
+        self.order: np.ndarray | None = None
+        self.source: np.ndarray | None = None
+        self.reordered: spa.csc_matrix | None = None
 
     def direction(self, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
         """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0], or None."""
         n, m = grad.shape[0], sigma.shape[0]
         data = self.base.copy()
         data[self.diagonal] += np.concatenate([shift, -1.0 / sigma])
-        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr), shape=(n + m, n + m))
+        rhs = np.concatenate([-grad, np.zeros(m)])
+        # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
+        options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         try:
-            # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
-            symmetric = {"SymmetricMode": True}
-            lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=symmetric)
-            sol = lu.solve(np.concatenate([-grad, np.zeros(m)]))
+            if self.order is None:
+                K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
+                lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", **options)
+                self._reorder(lu)
+                return lu.solve(rhs)[:n]
+            K = self.reordered
+            K.data = data[self.source]
+            sol = np.empty(n + m)
+            sol[self.order] = spla.splu(K, permc_spec="NATURAL", **options).solve(rhs[self.order])
         except RuntimeError:  # exactly singular
             return None
         return sol[:n]
+
+    def _reorder(self, lu) -> None:
+        """Keep the symmetric order of ``lu`` (rows and columns alike: diagonal pivots)."""
+        if not np.array_equal(lu.perm_r, lu.perm_c):
+            return
+        order = np.argsort(lu.perm_c)
+        # Entry positions as data, offset by one: an explicit 0 could be dropped.
+        tagged = spa.csc_matrix(
+            (np.arange(1.0, self.base.size + 1.0), self.pattern.indices, self.pattern.indptr)
+        )
+        reordered = tagged[order][:, order].tocsc()
+        reordered.sort_indices()
+        self.source = reordered.data.astype(np.int64) - 1
+        self.order, self.reordered = order, reordered
 
 
 def _exact_step(w, d, lb, ub, tau: float, slope: float, curvature: float) -> float:

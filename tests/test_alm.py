@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import qpsolvers
 import scipy.sparse as spa
+import scipy.sparse.linalg as spla
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize_scalar
@@ -75,6 +76,28 @@ def _solve_maros(name: str) -> qpsolvers.Solution:
     assert sol.found
     assert "alm" in sol.extras["safeguards"]
     return sol
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_newton_system_reuses_its_structure_exactly(seed):
+    # Pattern and fill-reducing order are built at the first step; later
+    # steps with other diagonals must solve the system they are given.
+    rng = np.random.default_rng(seed)
+    n, m = 40, 15
+    F = spa.random(n, 8, density=0.3, random_state=seed, format="csc")
+    P = spa.csc_matrix(F @ F.T)  # semidefinite, with some zero diagonal entries
+    A = spa.random(m, n, density=0.15, random_state=seed + 100, format="csc")
+    system = _alm.NewtonSystem(P, A)
+    for _ in range(4):
+        # Well conditioned, so that a wrong entry shows and rounding does not.
+        shift = rng.uniform(1.0, 100.0, n)
+        sigma = 10.0 ** rng.uniform(0, 3, m)
+        grad = rng.standard_normal(n)
+        d = system.direction(shift, sigma, grad)
+        K = spa.bmat([[P + spa.diags(shift), A.T], [A, spa.diags(-1.0 / sigma)]], format="csc")
+        expected = spla.spsolve(K, np.concatenate([-grad, np.zeros(m)]))[:n]
+        assert np.abs(d - expected).max() <= 1e-12 * np.abs(expected).max()
+    assert system.order is not None  # the later steps did reuse the order
 
 
 # Each solved by the augmented Lagrangian path, to qpbenchmark's high accuracy:
