@@ -406,27 +406,35 @@ def shifted(qp: BoxQP, rho: float, anchor: np.ndarray) -> BoxQP:
     return dataclasses.replace(qp, P=P, q=q, singular=False)
 
 
-def recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
-    """d scaled to unit max-norm if it proves the problem unbounded below, else None.
-
-    A direction with Pd = 0, Ad = 0, q'd < 0 that no finite bound stops
-    lowers the objective without limit from any feasible point.
-    """
+def feasible_ray(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
+    """d scaled to unit max-norm if Ad = 0 and no finite bound stops it (to RAY_TOL), else None."""
     size = float(np.max(np.abs(d), initial=0.0))
     if not np.isfinite(size) or size == 0.0:
         return None
     d = d / size
     A = qp.A
     absA = abs(A) if spa.issparse(A) else np.abs(A)
+    if (np.abs(A @ d) > RAY_TOL * (absA @ np.ones(qp.n))).any():
+        return None
+    if (np.isfinite(qp.lb) & (d < -RAY_TOL)).any() or (np.isfinite(qp.ub) & (d > RAY_TOL)).any():
+        return None
+    return d
+
+
+def recession_direction(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
+    """d scaled to unit max-norm if it proves the problem unbounded below, else None.
+
+    A direction with Pd = 0, Ad = 0, q'd < 0 that no finite bound stops
+    lowers the objective without limit from any feasible point.
+    """
+    d = feasible_ray(qp, d)
+    if d is None:
+        return None
     if qp.diag is not None:
         Pd, P_size = qp.diag * d, np.abs(qp.diag)
     else:
         Pd, P_size = qp.P @ d, np.abs(qp.P) @ np.ones(qp.n)
     if (np.abs(Pd) > CURVATURE_TOL * (P_size + np.finfo(float).tiny)).any():
-        return None
-    if (np.abs(A @ d) > RAY_TOL * (absA @ np.ones(qp.n))).any():
-        return None
-    if (np.isfinite(qp.lb) & (d < -RAY_TOL)).any() or (np.isfinite(qp.ub) & (d > RAY_TOL)).any():
         return None
     descent = float(qp.q @ d)
     return d if descent < -RAY_TOL * float(np.abs(qp.q) @ np.abs(d)) else None

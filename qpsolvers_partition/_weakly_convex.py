@@ -49,7 +49,7 @@ import scipy.sparse as spa
 from ._active_set import Result, Settings, solve_dual
 from ._box import Partition
 from ._polish import NEAR_BOUND, polish
-from ._proximal import RAY_TOL, recession_direction, shifted
+from ._proximal import feasible_ray, recession_direction, shifted
 from ._residuals import partition_residual
 from ._validation import NONCONVEX_TOL, SINGULAR_TOL, BoxQP
 
@@ -144,17 +144,10 @@ def _unbounded_along(qp: BoxQP, d: np.ndarray, top: float) -> np.ndarray | None:
     ray = recession_direction(qp, d)
     if ray is not None:
         return ray
-    size = float(np.abs(d).max(initial=0.0))
-    if not np.isfinite(size) or size == 0.0:
+    d = feasible_ray(qp, d)
+    if d is None or float(d @ (qp.P @ d)) >= -SINGULAR_TOL * top * float(d @ d):
         return None
-    d = d / size
-    if float(d @ (qp.P @ d)) >= -SINGULAR_TOL * top * float(d @ d):
-        return None
-    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
-    if (np.abs(qp.A @ d) > RAY_TOL * (absA @ np.ones(qp.n))).any():
-        return None
-    blocked = (np.isfinite(qp.lb) & (d < -RAY_TOL)) | (np.isfinite(qp.ub) & (d > RAY_TOL))
-    return None if blocked.any() else d
+    return d
 
 
 def _kkt_point(qp: BoxQP, sub: Result, tol: float) -> tuple | None:
