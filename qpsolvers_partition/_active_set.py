@@ -73,6 +73,16 @@ REFINE_ABOVE = 1e-2
 DEPENDENT_SCALE = 0.5
 # Shift of a singular S for that step, relative to its largest diagonal entry.
 REFINE_SHIFT = 1e-6
+# Status of a cold solve given up after its first step (``solve_dual``'s
+# ``rank_exit``): the caller tries another method. Never a user's status.
+RANK_DEFICIENT = "rank_deficient"
+# The rank deficit of S (rows minus free variables) after the first step above
+# which ``rank_exit`` gives up. Each freed variable is a kink of d that the
+# line search crosses, a few per proximal step (about 8 on CONT-050 and
+# CONT-100, deficits of 225 and 1345: 56 and 179 steps). Measured on sparse
+# staircases with n - m = 2, deficits of 1 to 11 take 2 to 128 quick steps,
+# where the augmented Lagrangian was 5 to 40 times slower.
+RANK_DEFICIT_MAX = 100
 
 
 @dataclass
@@ -312,12 +322,20 @@ def _bracketed(dual, it, d, lo, hi, s0, safeguards, prox):
     return best
 
 
-def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> Result:
+def solve_dual(
+    qp: BoxQP, settings: Settings, seed: Partition | None = None, rank_exit: bool = False
+) -> Result:
     """Run the globalised partitioning iteration on a validated QP.
 
     With a diagonal P and dense A the lean Newton loop of ``_newton`` runs
     first; the globalised iteration continues from where it stops. With
     ``settings.verbose`` the globalised iteration runs alone, to log each step.
+
+    With ``rank_exit``, a sparse S whose first step leaves more than
+    ``RANK_DEFICIT_MAX`` fewer free variables than rows ends the solve with
+    status ``RANK_DEFICIENT``. S is then singular by its rank, and stays so
+    while more than n - m variables are fixed; the proximal steps that
+    follow free a few variables each.
     """
     lean = None
     if _newton.compiled(qp) and not settings.verbose:
@@ -367,6 +385,9 @@ def solve_dual(qp: BoxQP, settings: Settings, seed: Partition | None = None) -> 
             if np.array_equal(start.point.partition.free, ~dual.curv.pinned):
                 dependent_rows = _top(S)
         it = dual.evaluate(reduced.newton_step(start.g), seed)
+        deficit = m - int(it.point.partition.free.sum())
+        if rank_exit and not isinstance(S, np.ndarray) and deficit > RANK_DEFICIT_MAX:
+            return Result(RANK_DEFICIENT, None, None, 1, None, sorted(set(safeguards)))
     else:
         it = dual.evaluate(lean.y)
     prox: Proximal | None = None

@@ -101,17 +101,20 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     Parameters
     ----------
     qp :
-        Validated problem with a non-diagonal P (``qp.P``).
+        Validated problem (P diagonal, ``qp.diag``, or not, ``qp.P``).
     settings :
         Solver settings (``tol``).
     x0 :
         Starting point (clipped to the box).
     """
-    P, A, D, E = _equilibrated(spa.csc_matrix(qp.P), spa.csc_matrix(qp.A))
+    P = spa.diags(qp.diag) if qp.diag is not None else qp.P
+    P, A, D, E = _equilibrated(spa.csc_matrix(P), spa.csc_matrix(qp.A))
     n, m = qp.n, qp.m
     system = NewtonSystem(P, A)
     original = qp
-    qp = dataclasses.replace(qp, P=None, q=D * qp.q, A=A, b=E * qp.b, lb=qp.lb / D, ub=qp.ub / D)
+    qp = dataclasses.replace(
+        qp, P=None, diag=None, q=D * qp.q, A=A, b=E * qp.b, lb=qp.lb / D, ub=qp.ub / D
+    )
     scale = max(float(np.abs(P.diagonal()).max(initial=0.0)), 1.0)
     sigma = np.full(m, SIGMA_START * scale)
     tau = SIGMA_START * scale

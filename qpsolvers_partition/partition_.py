@@ -20,7 +20,8 @@ import time
 import numpy as np
 from qpsolvers import ActiveSet, ParamError, Problem, Solution, SolverError
 
-from ._active_set import Result, Settings, solve_dual
+from ._active_set import RANK_DEFICIENT, Result, Settings, solve_dual
+from ._alm import solve_alm
 from ._box import Partition
 from ._inequalities import lift_point, row_multipliers
 from ._proximal import solve_proximal
@@ -123,7 +124,7 @@ def solve_with_curvature(
         elif qp.singular:
             result, info = solve_proximal(qp, options, seed, _anchor(qp, initvals))
         else:
-            result, info = solve_dual(qp, options, seed), {}
+            result, info = _solve_definite(qp, options, seed, _anchor(qp, initvals)), {}
     except KeyError as e:  # qpsolvers would report a KeyError as "not installed"
         raise SolverError(f"partition solver internal error: {e!r}") from e
     solution = _solution(problem, qp, result)
@@ -157,6 +158,25 @@ def partition_solve_qp(
     problem = Problem(P, q, G, h, A, b, lb, ub)
     solution = partition_solve_problem(problem, initvals, verbose, **settings)
     return solution.x if solution.found else None
+
+
+def _solve_definite(qp: BoxQP, options: Settings, seed, anchor) -> Result:
+    """The dual iteration, or the augmented Lagrangian where its S loses rank at once.
+
+    From a cold start with a sparse S (many sparse rows), a first step that
+    fixes more than n - m variables makes S singular by its rank; the dual
+    iteration's proximal steps then free a few variables each. CONT-100
+    (m = 9801, n - m = 396, 1741 variables fixed by the first step) took 179
+    of them, 18 s, and CONT-200 more than 40 s, against 1.3 s and 7.5 s for
+    the augmented Lagrangian, which needs no rank. Where the first step keeps
+    S's rank (the other sparse Maros-Meszaros problems, staircases) the dual
+    iteration is 1.3-7x faster than the augmented Lagrangian, and goes on.
+    """
+    result = solve_dual(qp, options, seed, rank_exit=seed is None)
+    if result.status != RANK_DEFICIENT:
+        return result
+    found = solve_alm(qp, options, np.zeros(qp.n) if anchor is None else anchor)
+    return found if found is not None else solve_dual(qp, options, seed)
 
 
 def _seed(qp: BoxQP, initvals, active_set) -> Partition | None:

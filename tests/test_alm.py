@@ -180,3 +180,32 @@ def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
         assert np.abs(x - exact.x).max() <= 1e-7
         reached += 1
     assert reached >= 36
+
+
+def _cont050() -> qpsolvers.Problem:
+    return next(iter(maros.load(max_n=5000, names={"CONT-050"}))).problem
+
+
+def test_rank_deficient_first_step_leaves_the_dual_iteration():
+    # CONT-050: m = 2401 sparse rows, n - m = 196, and the first dual step
+    # fixes 421 variables: S is singular by its rank (deficit 225).
+    from qpsolvers_partition._active_set import RANK_DEFICIENT, Settings, solve_dual
+    from qpsolvers_partition._validation import normalize
+
+    qp = normalize(*_cont050().unpack())
+    assert solve_dual(qp, Settings(), rank_exit=True).status == RANK_DEFICIENT
+    # Without the exit (a warm start, or the fallback) it goes on and solves.
+    assert solve_dual(qp, Settings()).status == "optimal"
+
+
+def test_rank_deficient_problem_solved_by_alm_matches_dual_iteration():
+    problem = _cont050()
+    sol = qpsolvers.solve_problem(problem, solver="partition")
+    assert sol.found and "alm" in sol.extras["safeguards"]
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+    # An empty active set seeds the dual iteration with its own cold start.
+    dual = qpsolvers.solve_problem(problem, solver="partition", active_set=qpsolvers.ActiveSet())
+    assert dual.found and "alm" not in dual.extras["safeguards"]
+    np.testing.assert_allclose(sol.x, dual.x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(sol.y, dual.y, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(sol.z_box, dual.z_box, rtol=1e-8, atol=1e-8)

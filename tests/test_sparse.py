@@ -307,3 +307,18 @@ def _solve_traced(problem):
         return sol, tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_small_rank_deficit_stays_on_the_dual_iteration(seed):
+    # n - m = 2: the first step leaves S short of rank by 1 to 11 (measured),
+    # which the dual iteration makes up in a few quick steps.
+    problem = staircase_problem(seed, 600, per_row=1)
+    sol = solve(problem)
+    assert sol.found and "alm" not in sol.extras["safeguards"]
+    assert kkt_rel(sol) <= 1e-9
+    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
+    assert peer.found
+    objective = 0.5 * sol.x @ (problem.P @ sol.x) + problem.q @ sol.x
+    peer_objective = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+    assert abs(objective - peer_objective) <= 1e-8 * max(1.0, abs(peer_objective))
