@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import qpsolvers
+import scipy.sparse as spa
 
 import qpsolvers_partition  # noqa: F401  (registers "partition")
 
@@ -97,3 +98,29 @@ def qpsolvers_kkt_rel(solution) -> float:
     )
     residuals = (solution.primal_residual(), solution.dual_residual(), solution.duality_gap())
     return max(r / s for r, s in zip(residuals, scales, strict=True))
+
+
+def staircase_problem(
+    seed: int, m: int, per_row: int = 3, flat: float = 0.0, pinned_row: bool = False
+) -> qpsolvers.Problem:
+    """m sparse rows, row i on variables per_row*i ... per_row*i + per_row + 1 (diagonal P).
+
+    Consecutive rows share two variables, so S = A_F P_FF^-1 A_F' is banded:
+    the sparse Schur complement pays. ``flat`` is the fraction of variables
+    without curvature (the proximal loop); ``pinned_row`` pins every
+    variable of row 0 (lb = ub), so that S is singular at every partition.
+    """
+    rng = np.random.default_rng(seed)
+    n = per_row * m + 2
+    rows = np.repeat(np.arange(m), per_row + 2)
+    cols = (per_row * np.arange(m))[:, None] + np.arange(per_row + 2)
+    A = spa.csr_matrix((rng.uniform(0.5, 2.0, rows.size), (rows, cols.ravel())), shape=(m, n))
+    p = rng.uniform(0.1, 10.0, n)
+    p[rng.random(n) < flat] = 0.0
+    lb, ub = np.zeros(n), np.ones(n)
+    x_feas = rng.uniform(0.0, 1.0, n)
+    if pinned_row:
+        row0 = A[0].indices
+        lb[row0] = ub[row0] = x_feas[row0]
+    q = 3.0 * rng.standard_normal(n)
+    return qpsolvers.Problem(spa.diags(p, format="csc"), q, A=A, b=A @ x_feas, lb=lb, ub=ub)

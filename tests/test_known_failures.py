@@ -11,7 +11,7 @@ became the proximal method of multipliers, and is now
 import numpy as np
 import pytest
 import qpsolvers
-from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve
+from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve, staircase_problem
 
 
 def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Problem:
@@ -44,3 +44,33 @@ def test_wide_curvature_failure_is_honest():
     if "daqp" in qpsolvers.available_solvers:
         peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
         assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable
+
+
+def narrow_staircase_problem() -> qpsolvers.Problem:
+    """600 banded rows on 602 variables (n - m = 2), a small P and a large q.
+
+    Found in session 7 while testing the rank exit of the dual iteration
+    (``_active_set.RANK_DEFICIT_MAX``). The first dual step fixes 224 more
+    variables than S's rank allows; the proximal steps then free about one
+    each and reach the solution (two variables at a bound, |y| = 2.6e4) after
+    about 205 steps, past ``max_iter`` = 200. The augmented Lagrangian, tried
+    first, stalls at a residual of 5e-5 with its penalties at their cap.
+    Clarabel, PIQP and ProxQP solve it.
+    """
+    base = staircase_problem(0, 600, per_row=1)
+    return qpsolvers.Problem(
+        base.P * 1e-2, base.q * 30.0, A=base.A, b=base.b, lb=base.lb, ub=base.ub
+    )
+
+
+@pytest.mark.xfail(strict=True, reason="dual iteration crawls past max_iter; ALM stalls")
+def test_narrow_staircase_solves():
+    assert solve(narrow_staircase_problem()).found
+
+
+def test_narrow_staircase_failure_is_honest():
+    problem = narrow_staircase_problem()
+    sol = solve(problem)
+    assert not sol.found and sol.x is None and sol.extras["status"] == "max_iter"
+    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
+    assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable

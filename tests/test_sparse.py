@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import qpsolvers
 import scipy.sparse as spa
-from problems import PEERS, kkt_rel, qpsolvers_kkt_rel, random_problem, solve
+from problems import PEERS, kkt_rel, qpsolvers_kkt_rel, random_problem, solve, staircase_problem
 
 from qpsolvers_partition._box import Partition
 from qpsolvers_partition._kkt import factor_reduced, factor_shifted, solve_augmented, weighted_gram
@@ -164,32 +164,6 @@ def test_schur_updates_match_rebuilds():
         np.testing.assert_allclose(S, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
         updated = max(updated, curv._schur.updates)
     assert updated > 0
-
-
-def staircase_problem(
-    seed: int, m: int, per_row: int = 3, flat: float = 0.0, pinned_row: bool = False
-) -> qpsolvers.Problem:
-    """m sparse rows, row i on variables per_row*i ... per_row*i + per_row + 1 (diagonal P).
-
-    Consecutive rows share two variables, so S = A_F P_FF^-1 A_F' is banded:
-    the sparse Schur complement pays. ``flat`` is the fraction of variables
-    without curvature (the proximal loop); ``pinned_row`` pins every
-    variable of row 0 (lb = ub), so that S is singular at every partition.
-    """
-    rng = np.random.default_rng(seed)
-    n = per_row * m + 2
-    rows = np.repeat(np.arange(m), per_row + 2)
-    cols = (per_row * np.arange(m))[:, None] + np.arange(per_row + 2)
-    A = spa.csr_matrix((rng.uniform(0.5, 2.0, rows.size), (rows, cols.ravel())), shape=(m, n))
-    p = rng.uniform(0.1, 10.0, n)
-    p[rng.random(n) < flat] = 0.0
-    lb, ub = np.zeros(n), np.ones(n)
-    x_feas = rng.uniform(0.0, 1.0, n)
-    if pinned_row:
-        row0 = A[0].indices
-        lb[row0] = ub[row0] = x_feas[row0]
-    q = 3.0 * rng.standard_normal(n)
-    return qpsolvers.Problem(spa.diags(p, format="csc"), q, A=A, b=A @ x_feas, lb=lb, ub=ub)
 
 
 def dense_copy(problem: qpsolvers.Problem) -> qpsolvers.Problem:
