@@ -81,7 +81,8 @@ RANK_DEFICIENT = "rank_deficient"
 # line search crosses, a few per proximal step (about 8 on CONT-050 and
 # CONT-100, deficits of 225 and 1345: 56 and 179 steps). Measured on sparse
 # staircases with n - m = 2, deficits of 1 to 11 take 2 to 128 quick steps,
-# where the augmented Lagrangian was 5 to 40 times slower.
+# where the augmented Lagrangian took 7 to 55 times as long (once by failing
+# first, the dual iteration then running from the start).
 RANK_DEFICIT_MAX = 100
 
 
