@@ -1,4 +1,4 @@
-"""Proximal augmented Lagrangian with semismooth Newton steps, for a non-diagonal P.
+"""Proximal augmented Lagrangian with semismooth Newton steps (non-diagonal P, or rank lost).
 
 The method of QPALM (Hermans, Themelis and Patrinos, "QPALM: A Newton-type
 Proximal Augmented Lagrangian Method for Quadratic Programs", 58th IEEE CDC,
@@ -30,7 +30,9 @@ active-set steps of ``_crossover`` from there), accepted only when the
 original problem's relative residuals meet ``Settings.tol``. When it does
 not get there (its Newton steps stop converging twice in a row, or the
 residual stops halving), the caller falls back to the proximal partitioning
-loop, which also gives the infeasibility certificates. Measured on the
+loop (or, for a diagonal P whose dual iteration lost rank at its first step,
+see ``partition_._solve_definite``, to the dual iteration), which also gives
+the infeasibility certificates. Measured on the
 Maros-Meszaros problems with a non-diagonal P: CVXQP2_M 0.4 s (the lifted
 loop did not finish in 10 s), GOULDQP3 0.2 s (4 s), CVXQP*_S 2-20x faster;
 the LP-like GOULDQP2 (half the diagonal of P zero), QSCSD6 and QBANDM in

@@ -124,7 +124,7 @@ def solve_with_curvature(
         elif qp.singular:
             result, info = solve_proximal(qp, options, seed, _anchor(qp, initvals))
         else:
-            result, info = _solve_definite(qp, options, seed, _anchor(qp, initvals)), {}
+            result, info = _solve_definite(qp, options, seed), {}
     except KeyError as e:  # qpsolvers would report a KeyError as "not installed"
         raise SolverError(f"partition solver internal error: {e!r}") from e
     solution = _solution(problem, qp, result)
@@ -160,22 +160,25 @@ def partition_solve_qp(
     return solution.x if solution.found else None
 
 
-def _solve_definite(qp: BoxQP, options: Settings, seed, anchor) -> Result:
+def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     """The dual iteration, or the augmented Lagrangian where its S loses rank at once.
 
     From a cold start with a sparse S (many sparse rows), a first step that
     fixes more than n - m variables makes S singular by its rank; the dual
     iteration's proximal steps then free a few variables each. CONT-100
     (m = 9801, n - m = 396, 1741 variables fixed by the first step) took 179
-    of them, 18 s, and CONT-200 more than 40 s, against 1.3 s and 7.5 s for
+    of them, 18 s, and CONT-200 more than 40 s, against 1.5 s and 7.5 s for
     the augmented Lagrangian, which needs no rank. Where the first step keeps
-    S's rank (the other sparse Maros-Meszaros problems, staircases) the dual
-    iteration is 1.3-7x faster than the augmented Lagrangian, and goes on.
+    S's rank (AUG2DC, AUG3DC and their QP variants; sparse staircases) the
+    dual iteration goes on: there it is 1.4-7x faster. The augmented
+    Lagrangian ignores ``max_iter`` and ``eps_abs``, as it does for a
+    non-diagonal P.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None)
     if result.status != RANK_DEFICIENT:
         return result
-    found = solve_alm(qp, options, np.zeros(qp.n) if anchor is None else anchor)
+    # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
+    found = solve_alm(qp, options, np.zeros(qp.n))
     return found if found is not None else solve_dual(qp, options, seed)
 
 

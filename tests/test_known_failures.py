@@ -50,12 +50,13 @@ def narrow_staircase_problem() -> qpsolvers.Problem:
     """600 banded rows on 602 variables (n - m = 2), a small P and a large q.
 
     Found in session 7 while testing the rank exit of the dual iteration
-    (``_active_set.RANK_DEFICIT_MAX``). The first dual step fixes 224 more
-    variables than S's rank allows; the proximal steps then free about one
-    each and reach the solution (two variables at a bound, |y| = 2.6e4) after
-    about 205 steps, past ``max_iter`` = 200. The augmented Lagrangian, tried
-    first, stalls at a residual of 5e-5 with its penalties at their cap.
-    Clarabel, PIQP and ProxQP solve it.
+    (``_active_set.RANK_DEFICIT_MAX``). The first dual step leaves S short of
+    rank by 224; the proximal steps then free about one variable each and
+    run out of ``max_iter`` = 200 near the solution (two variables at a
+    bound, |y| = 2.6e4). With a larger ``max_iter`` the iteration ends
+    ``stalled`` at step 205, not found either (the review's measurement).
+    The augmented Lagrangian, tried first, stalls at a residual of 5e-5 with
+    its penalties at their cap. Clarabel, PIQP and ProxQP solve it.
     """
     base = staircase_problem(0, 600, per_row=1)
     return qpsolvers.Problem(
@@ -63,7 +64,7 @@ def narrow_staircase_problem() -> qpsolvers.Problem:
     )
 
 
-@pytest.mark.xfail(strict=True, reason="dual iteration crawls past max_iter; ALM stalls")
+@pytest.mark.xfail(strict=True, reason="dual iteration crawls to max_iter; ALM stalls")
 def test_narrow_staircase_solves():
     assert solve(narrow_staircase_problem()).found
 

@@ -285,7 +285,7 @@ def _solve_traced(problem):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_small_rank_deficit_stays_on_the_dual_iteration(seed):
-    # n - m = 2: the first step leaves S short of rank by 1 to 11 (measured),
+    # n - m = 2: the first step leaves S short of rank by at most 11 (measured),
     # which the dual iteration makes up in a few quick steps.
     problem = staircase_problem(seed, 600, per_row=1)
     sol = solve(problem)
