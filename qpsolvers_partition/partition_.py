@@ -29,6 +29,7 @@ from ._residuals import kkt_point
 from ._validation import BoxQP, normalize
 from ._weakly_convex import solve_weakly_convex
 
+DEFAULT_MAX_ITER = Settings.max_iter
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
 
@@ -173,13 +174,27 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     dual iteration goes on: there it is 1.4-7x faster. The augmented
     Lagrangian ignores ``max_iter`` and ``eps_abs``, as it does for a
     non-diagonal P.
+
+    The augmented Lagrangian is also the last resort when the dual
+    iteration stalls at its rounding floor, or runs out of a ``max_iter``
+    not set below its default (a lower one is a budget, and kept): with a
+    diagonal P of condition 1e16 (``tests/test_known_failures.py``) the dual
+    iteration failed 17 of 60 problems and the augmented Lagrangian solved
+    15 of them exactly, in 0.05-0.1 s each.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None)
-    if result.status != RANK_DEFICIENT:
-        return result
-    # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
-    found = solve_alm(qp, options, np.zeros(qp.n))
-    return found if found is not None else solve_dual(qp, options, seed)
+    if result.status == RANK_DEFICIENT:
+        # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
+        found = solve_alm(qp, options, np.zeros(qp.n))
+        return found if found is not None else solve_dual(qp, options, seed)
+    if result.status == "stalled" or (
+        result.status == "max_iter" and options.max_iter >= DEFAULT_MAX_ITER
+    ):
+        found = solve_alm(qp, options, np.zeros(qp.n))
+        if found is not None:
+            found.safeguards = sorted(set(found.safeguards) | set(result.safeguards))
+            return found
+    return result
 
 
 def _seed(qp: BoxQP, initvals, active_set) -> Partition | None:

@@ -20,10 +20,11 @@ def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Proble
     Found by an ad-hoc sweep in session 2. At cond(P) = 1e16, 38 of 60 such
     problems first ended ``stalled``: curvatures of 1e-8 were taken for zeros
     and sent to the proximal loop. Since a diagonal entry counts as zero only
-    below 1e-24 of the largest, 16 of 60 still fail, now on the definite path
-    (``max_iter`` or ``stalled`` after proximal steps on singular pieces of
-    the dual), where DAQP solves all 16; at cond 1e12, 1 of 60; at 1e8 and
-    below, none.
+    below 1e-24 of the largest, the dual iteration fails 17 of 60 (``max_iter``
+    or ``stalled`` after proximal steps on singular pieces of the dual), where
+    DAQP solves them all. Since session 7 the augmented Lagrangian is the last
+    resort there (``partition_._solve_definite``) and solves 15 of the 17 to
+    relative KKT residuals near 1e-16; seeds 9 and 32 still end ``max_iter``.
     """
     base = random_problem(seed, 40, 6, load=3.0)
     p = 10.0 ** np.random.default_rng(seed).choice([-exponent, 0.0, exponent], 40)
@@ -32,13 +33,34 @@ def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Proble
     )
 
 
-@pytest.mark.xfail(strict=True, reason="cond(P) = 1e16 diagonal P stalls at its rounding floor")
+@pytest.mark.xfail(strict=True, reason="cond(P) = 1e16: dual iteration and ALM both fail")
 def test_wide_curvature_range_solves():
-    assert solve(wide_curvature_problem(2)).found
+    assert solve(wide_curvature_problem(9)).found
+
+
+@pytest.mark.parametrize("seed", [2, 8, 36])
+def test_wide_curvature_solved_by_the_last_resort(seed):
+    # The dual iteration ends max_iter (2, 36) or stalled (8) on these.
+    problem = wide_curvature_problem(seed)
+    sol = solve(problem)
+    assert sol.found and "alm" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+    if "daqp" in qpsolvers.available_solvers:
+        peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+        assert peer.found
+        objective = 0.5 * sol.x @ (problem.P @ sol.x) + problem.q @ sol.x
+        peer_objective = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+        assert abs(objective - peer_objective) <= 1e-9 * max(1.0, abs(peer_objective))
+
+
+def test_a_lowered_max_iter_is_a_budget():
+    # Below its default, max_iter is the caller's budget: no last resort.
+    sol = solve(wide_curvature_problem(2), max_iter=150)
+    assert not sol.found and sol.extras["status"] == "max_iter"
 
 
 def test_wide_curvature_failure_is_honest():
-    problem = wide_curvature_problem(2)
+    problem = wide_curvature_problem(9)
     sol = solve(problem)
     assert not sol.found and sol.x is None and sol.extras["status"] in ("stalled", "max_iter")
     if "daqp" in qpsolvers.available_solvers:
