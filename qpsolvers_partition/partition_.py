@@ -176,20 +176,18 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     non-diagonal P.
 
     The augmented Lagrangian is also the last resort when the dual
-    iteration stalls at its rounding floor, or runs out of a ``max_iter``
-    not set below its default (a lower one is a budget, and kept): with a
-    diagonal P of condition 1e16 (``tests/test_known_failures.py``) the dual
-    iteration failed 17 of 60 problems and the augmented Lagrangian solved
-    15 of them exactly, in 0.05-0.1 s each.
+    iteration ends ``stalled`` or ``max_iter``, unless ``max_iter`` was set
+    below its default (a budget, kept: real-time frames): with a diagonal P
+    of condition 1e16 (``tests/test_known_failures.py``) the dual iteration
+    failed 17 of 60 problems and the augmented Lagrangian solved 15 of them
+    exactly, in 0.05-0.1 s each. The same holds for a non-diagonal definite P.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None)
     if result.status == RANK_DEFICIENT:
         # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
         found = solve_alm(qp, options, np.zeros(qp.n))
         return found if found is not None else solve_dual(qp, options, seed)
-    if result.status == "stalled" or (
-        result.status == "max_iter" and options.max_iter >= DEFAULT_MAX_ITER
-    ):
+    if result.status in ("stalled", "max_iter") and options.max_iter >= DEFAULT_MAX_ITER:
         found = solve_alm(qp, options, np.zeros(qp.n))
         if found is not None:
             found.safeguards = sorted(set(found.safeguards) | set(result.safeguards))

@@ -53,10 +53,12 @@ def test_wide_curvature_solved_by_the_last_resort(seed):
         assert abs(objective - peer_objective) <= 1e-9 * max(1.0, abs(peer_objective))
 
 
-def test_a_lowered_max_iter_is_a_budget():
-    # Below its default, max_iter is the caller's budget: no last resort.
-    sol = solve(wide_curvature_problem(2), max_iter=150)
-    assert not sol.found and sol.extras["status"] == "max_iter"
+@pytest.mark.parametrize("seed, status", [(2, "max_iter"), (8, "stalled")])
+def test_a_lowered_max_iter_is_a_budget(seed, status):
+    # Below its default, max_iter is the caller's budget: no last resort,
+    # whether the dual iteration runs out (seed 2) or stalls before (seed 8).
+    sol = solve(wide_curvature_problem(seed), max_iter=150)
+    assert not sol.found and sol.extras["status"] == status
 
 
 def test_wide_curvature_failure_is_honest():
