@@ -186,13 +186,19 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     if result.status == RANK_DEFICIENT:
         # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
         found = solve_alm(qp, options, np.zeros(qp.n))
-        return found if found is not None else solve_dual(qp, options, seed)
+        return _after(result, found) if found is not None else solve_dual(qp, options, seed)
     if result.status in ("stalled", "max_iter") and options.max_iter >= DEFAULT_MAX_ITER:
         found = solve_alm(qp, options, np.zeros(qp.n))
         if found is not None:
-            found.safeguards = sorted(set(found.safeguards) | set(result.safeguards))
-            return found
+            return _after(result, found)
     return result
+
+
+def _after(tried: Result, found: Result) -> Result:
+    """The augmented Lagrangian's answer, with the dual iteration's steps and safeguards."""
+    found.safeguards = sorted(set(found.safeguards) | set(tried.safeguards))
+    found.iterations += tried.iterations
+    return found
 
 
 def _seed(qp: BoxQP, initvals, active_set) -> Partition | None:
