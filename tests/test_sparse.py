@@ -296,3 +296,18 @@ def test_small_rank_deficit_stays_on_the_dual_iteration(seed):
     objective = 0.5 * sol.x @ (problem.P @ sol.x) + problem.q @ sol.x
     peer_objective = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
     assert abs(objective - peer_objective) <= 1e-8 * max(1.0, abs(peer_objective))
+
+
+def test_rank_exit_only_for_a_sparse_schur_complement():
+    # 300 rows keep S dense (below SPARSE_MIN_ROWS): the first step leaves it
+    # short of rank by 187, past RANK_DEFICIT_MAX, and the dual iteration
+    # still goes on (152 steps) instead of handing over.
+    from qpsolvers_partition._active_set import RANK_DEFICIT_MAX, Settings, solve_dual
+
+    base = staircase_problem(0, 300, per_row=1)
+    problem = qpsolvers.Problem(
+        base.P * 1e-2, base.q * 30.0, A=base.A, b=base.b, lb=base.lb, ub=base.ub
+    )
+    qp = normalize(*problem.unpack())
+    assert qp.m < 500 and RANK_DEFICIT_MAX < 187
+    assert solve_dual(qp, Settings(), rank_exit=True).status == "optimal"
