@@ -386,8 +386,8 @@ def solve_dual(
             if np.array_equal(start.point.partition.free, ~dual.curv.pinned):
                 dependent_rows = _top(S)
         it = dual.evaluate(reduced.newton_step(start.g), seed)
-        deficit = m - int(it.point.partition.free.sum())
-        if rank_exit and not isinstance(S, np.ndarray) and deficit > RANK_DEFICIT_MAX:
+        sparse_S = not isinstance(S, np.ndarray)
+        if rank_exit and sparse_S and m - it.point.partition.free.sum() > RANK_DEFICIT_MAX:
             return Result(RANK_DEFICIENT, None, None, 1, None, sorted(set(safeguards)))
     else:
         it = dual.evaluate(lean.y)

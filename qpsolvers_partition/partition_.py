@@ -183,15 +183,16 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     exactly, in 0.05-0.1 s each. The same holds for a non-diagonal definite P.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None)
-    if result.status == RANK_DEFICIENT:
-        # A cold start: no initvals, so the augmented Lagrangian starts from 0 too.
-        found = solve_alm(qp, options, np.zeros(qp.n))
-        return _after(result, found) if found is not None else solve_dual(qp, options, seed)
-    if result.status in ("stalled", "max_iter") and options.max_iter >= DEFAULT_MAX_ITER:
-        found = solve_alm(qp, options, np.zeros(qp.n))
-        if found is not None:
-            return _after(result, found)
-    return result
+    rank_lost = result.status == RANK_DEFICIENT
+    failed = result.status in ("stalled", "max_iter") and options.max_iter >= DEFAULT_MAX_ITER
+    if not (rank_lost or failed):
+        return result
+    # From 0: a rank exit is a cold start (no initvals), and a failed
+    # iteration's last point is no better a start.
+    found = solve_alm(qp, options, np.zeros(qp.n))
+    if found is not None:
+        return _after(result, found)
+    return solve_dual(qp, options, seed) if rank_lost else result
 
 
 def _after(tried: Result, found: Result) -> Result:
