@@ -43,6 +43,7 @@ import scipy.sparse as spa
 
 from . import _newton
 from ._box import BoxPoint, DenseCurvature, DiagonalCurvature, Partition, clip_partition
+from ._crossover import crossover
 from ._kkt import (
     clip_to_box,
     factor_reduced,
@@ -478,6 +479,15 @@ def solve_dual(
         if polished is not None:
             safeguards.append("augmented_polish")
             return _result("optimal", dual, polished, k, safeguards, residual=res)
+        # A partition a bound or two from the exact one, where the rounding of
+        # large multipliers hides the way (|y| = 8e7 on an LP-like staircase,
+        # one bound too many fixed): exact active-set steps from it.
+        part = it.point.partition
+        crossed = crossover(dual.qp, it.point.x, part, it.y * dual.row_scale, settings.tol)
+        if crossed is not None:
+            x, y, part, res = crossed
+            safeguards = sorted(set(safeguards) | {"crossover"})
+            return Result("optimal", x, y, k, part, safeguards, residual=res)
         return _result("stalled", dual, it, k, safeguards, residual=res)
     return _result("max_iter", dual, it, k, safeguards, residual=res)
 

@@ -95,6 +95,9 @@ EXTRA_ITERATIONS = 3
 # iterates, rounded one way, needed a third (at a residual of 3e-11); with
 # two, the augmented Lagrangian gave up and the fallback took 15 s, not 5.
 CROSSINGS = 4
+# The closest iterate's residual below which a failing iteration still tries
+# one crossover from it (above POLISH_BELOW, where none was tried).
+LAST_CROSSOVER_BELOW = 1e-4
 
 
 def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
@@ -130,6 +133,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     inner_tol = INNER_START
     best, stalls, unconverged = np.inf, 0, 0
     crossings = 0
+    closest = (np.inf, None, None, None)
     for k in range(1, MAX_OUTER + 1):
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
         x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
@@ -186,10 +190,30 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         # The polish, not the inner solve, gives the digits: past INNER_FLOOR
         # a semismooth Newton step at a large penalty only meets rounding.
         inner_tol = max(min(INNER_DECREASE * inner_tol, 0.1 * res), INNER_FLOOR)
+        if res < closest[0]:
+            closest = (res, x_orig, y_orig, candidates[-1] if candidates else new_part)
         best, stalls = (res, 0) if res < 0.5 * best else (best, stalls + 1)
         if stalls >= STALL_ITERATIONS:
             break
+    if accepted is None:
+        accepted = _last_crossover(original, closest, crossings, settings.tol)
     return None if accepted is None else _found(accepted, newton)
+
+
+def _last_crossover(qp, closest: tuple, crossings: int, tol: float) -> tuple | None:
+    """A crossover from the closest iterate, when the iteration gives up short of POLISH_BELOW.
+
+    With its penalties at their cap the iteration can stop a few bounds from
+    the exact partition and drift away again (a sparse staircase with n - m
+    = 2: one bound wrong at a residual of 4e-5, then 2e-3).
+    """
+    res, x, y, part = closest
+    if res > LAST_CROSSOVER_BELOW or res <= POLISH_BELOW or crossings >= CROSSINGS:
+        return None
+    crossed = crossover(qp, x, part, y, tol)
+    if crossed is None:
+        return None
+    return (crossed[3], *crossed[:3], "crossover")
 
 
 def _found(accepted: tuple, newton: int) -> Result:

@@ -10,6 +10,7 @@ solve of the original problem's KKT system on it.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as spa
 
 from ._box import Partition
 from ._kkt import clip_to_box
@@ -46,6 +47,8 @@ def crossover(
         seen.add(key)
         x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
         solved = solve_on_partition(qp, x, part, y)
+        if solved is not None and not _rows_met(qp, solved[0]):
+            solved = None  # more rows than free variables: a least-squares point only
         if solved is not None:
             inside = clip_to_box(solved[0], qp.lb, qp.ub)
             if inside is None:
@@ -60,9 +63,42 @@ def crossover(
         z_box, _ = kkt_point(qp, x, y, ~part.free)
         wrong = wrong_sign(qp, part, z_box) > 0.0
         if not wrong.any():
-            return None
+            if solved is not None:
+                return None
+            # No solution on the partition and every sign right: free the
+            # bound whose multiplier is nearest 0 (seen: a sparse staircase
+            # with n - m = 2, one bound too many fixed by the augmented
+            # Lagrangian, its multiplier 1e-5 of its terms).
+            wrong = _weakest_bound(qp, part, x, y, z_box)
+            if wrong is None:
+                return None
         part = Partition(part.lower & ~wrong, part.upper & ~wrong)
     return None
+
+
+# Rows whose residual, relative to their largest term, is above this are
+# not solved by a point on the partition.
+ROWS_MET = 1e-9
+
+
+def _rows_met(qp: BoxQP, x: np.ndarray) -> bool:
+    """Whether A x = b holds to ROWS_MET, relative to the rows' largest term."""
+    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
+    return float(np.abs(qp.A @ x - qp.b).max(initial=0.0)) <= ROWS_MET * size
+
+
+def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None:
+    """A mask of the one movable fixed variable whose |z| is smallest against its terms."""
+    movable = ~part.free & (qp.lb < qp.ub)
+    if not movable.any():
+        return None
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
+    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
+    weakness = np.where(movable, np.abs(z_box) / terms, np.inf)
+    mask = np.zeros(qp.n, dtype=bool)
+    mask[int(np.argmin(weakness))] = True
+    return mask
 
 
 def _blocked_step(qp: BoxQP, x: np.ndarray, target: np.ndarray, part: Partition) -> tuple:

@@ -206,16 +206,18 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
         K = np.block([[H_FF, A_F.T], [A_F, np.zeros((m, m))]])
     sol = None
     if k >= m:
-        if sparse:
-            try:
-                sol = spla.splu(K).solve(rhs)
-            except RuntimeError:  # exactly singular
-                sol = None
-        else:
-            lu, piv, info = lapack.dgetrf(K)
-            sol = lapack.dgetrs(lu, piv, rhs)[0] if info == 0 else None
-    if sol is not None and np.isfinite(sol).all():
-        return sol[:k], sol[k:]
+        solve = _lu_solver(K, sparse)
+        sol = None if solve is None else solve(rhs)
+        if sol is not None and np.isfinite(sol).all():
+            # Partial pivoting bounds the residual by eps |L||U||sol|: rows of
+            # A x = b can inherit the rounding of large multipliers (seen:
+            # |y| = 4e4 beside a P of 1e-3 left A x = b 3x above its 1e-12
+            # tolerance). Refinement with the same factor brings each row to
+            # its own rounding level.
+            sol = _refine(K, abs(K) if sparse else np.abs(K), solve, rhs, sol)
+            if sol is None:
+                sol = solve(rhs)
+            return sol[:k], sol[k:]
     if spa.issparse(A_F) and m >= SPARSE_MIN_ROWS:
         return refined_solve(H_FF, A_F, top, bottom, np.zeros(k + m))
     if k + m > LSTSQ_MAX:
@@ -228,6 +230,19 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if not np.isfinite(sol).all():
         return None
     return sol[:k], sol[k:]
+
+
+def _lu_solver(K, sparse: bool):
+    """rhs -> K^-1 rhs by an LU with partial pivoting, or None when K is exactly singular."""
+    if sparse:
+        try:
+            return spla.splu(K).solve
+        except RuntimeError:
+            return None
+    lu, piv, info = lapack.dgetrf(K)
+    if info != 0:
+        return None
+    return lambda rhs: lapack.dgetrs(lu, piv, rhs)[0]
 
 
 def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndarray):
@@ -255,14 +270,14 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
             lu = spla.splu(spa.csc_matrix(K + spa.diags(eps * signs)))
         except RuntimeError:
             continue
-        best = _refine(K, absK, lu, rhs, start)
+        best = _refine(K, absK, lu.solve, rhs, start)
         if best is not None:
             return best[:k], best[k:]
     return None
 
 
-def _refine(K, absK, lu, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | None:
-    """Iterative refinement of K s = rhs from ``start`` with an approximate LU of K."""
+def _refine(K, absK, solve, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | None:
+    """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1."""
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
     for _ in range(REFINE_STEPS):
         residual = rhs - K @ sol
@@ -280,7 +295,7 @@ def _refine(K, absK, lu, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | Non
             break
         if error < best_error:
             best, best_error = sol, error
-        sol = sol + lu.solve(residual)
+        sol = sol + solve(residual)
         if not np.isfinite(sol).all():
             break
     return best if best is not None and best_error[0] == 0.0 else None

@@ -29,7 +29,19 @@ from ._residuals import kkt_point
 from ._validation import BoxQP, normalize
 from ._weakly_convex import solve_weakly_convex
 
-DEFAULT_MAX_ITER = Settings.max_iter
+# The default iteration budget grows with the number of variables: on
+# LP-like problems (small P, large q) with few more variables than rows the
+# dual iteration frees one or two bounds a step, and sparse staircases with
+# n - m = 2 needed 186 to 790 steps at n = 602 and 1502 (a millisecond each).
+MIN_DEFAULT_ITER = 200
+MAX_DEFAULT_ITER = 2000
+
+
+def default_max_iter(n: int) -> int:
+    """The ``max_iter`` used when none is given: 2n, within [200, 2000]."""
+    return min(max(MIN_DEFAULT_ITER, 2 * n), MAX_DEFAULT_ITER)
+
+
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
 
@@ -56,7 +68,7 @@ def partition_solve_problem(
     verbose :
         Print an iteration log.
     settings :
-        ``max_iter`` (default 200), ``tol`` (relative equality tolerance per
+        ``max_iter`` (default 2n, within [200, 2000]), ``tol`` (relative equality tolerance per
         row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0) and
         ``active_set`` (a ``qpsolvers.ActiveSet`` seeding the fixed set).
 
@@ -118,6 +130,8 @@ def solve_with_curvature(
         # A seed from an earlier frame may name a bound that is now infinite.
         seed = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     options = Settings(verbose=verbose, **settings)
+    if "max_iter" not in settings:
+        options.max_iter = default_max_iter(qp.n)
     solve_start = time.perf_counter()
     try:
         if qp.nonconvexity:
@@ -184,7 +198,8 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None)
     rank_lost = result.status == RANK_DEFICIENT
-    failed = result.status in ("stalled", "max_iter") and options.max_iter >= DEFAULT_MAX_ITER
+    budget = options.max_iter < default_max_iter(qp.n)
+    failed = result.status in ("stalled", "max_iter") and not budget
     if not (rank_lost or failed):
         return result
     # From 0: a rank exit is a cold start (no initvals), and a failed

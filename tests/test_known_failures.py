@@ -5,13 +5,15 @@ strict xfail so that a fix shows up as an unexpected pass and the entry moves
 to the regular tests. The LP-like stall of session 1
 (``psd_problem(0, 16, 11, 0, False)``) is solved since the proximal loop
 became the proximal method of multipliers, and is now
-``test_semidefinite.test_linear_program_16x11_matches_highs``.
+``test_semidefinite.test_linear_program_16x11_matches_highs``. The
+narrow staircases of session 7 (n - m = 2, small P, large q) are solved
+since session 8 and are in ``test_sparse.py``.
 """
 
 import numpy as np
 import pytest
 import qpsolvers
-from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve, staircase_problem
+from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve
 
 
 def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Problem:
@@ -68,34 +70,3 @@ def test_wide_curvature_failure_is_honest():
     if "daqp" in qpsolvers.available_solvers:
         peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
         assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable
-
-
-def narrow_staircase_problem() -> qpsolvers.Problem:
-    """600 banded rows on 602 variables (n - m = 2), a small P and a large q.
-
-    Found in session 7 while testing the rank exit of the dual iteration
-    (``_active_set.RANK_DEFICIT_MAX``). The first dual step leaves S short of
-    rank by 224; the proximal steps then free about one variable each and
-    run out of ``max_iter`` = 200 near the solution (two variables at a
-    bound, |y| = 2.6e4). With a larger ``max_iter`` the iteration ends
-    ``stalled`` at step 205, not found either (the review's measurement).
-    The augmented Lagrangian, tried first, stalls at a residual of 5e-5 with
-    its penalties at their cap. Clarabel, PIQP and ProxQP solve it.
-    """
-    base = staircase_problem(0, 600, per_row=1)
-    return qpsolvers.Problem(
-        base.P * 1e-2, base.q * 30.0, A=base.A, b=base.b, lb=base.lb, ub=base.ub
-    )
-
-
-@pytest.mark.xfail(strict=True, reason="dual iteration crawls to max_iter; ALM stalls")
-def test_narrow_staircase_solves():
-    assert solve(narrow_staircase_problem()).found
-
-
-def test_narrow_staircase_failure_is_honest():
-    problem = narrow_staircase_problem()
-    sol = solve(problem)
-    assert not sol.found and sol.x is None and sol.extras["status"] == "max_iter"
-    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
-    assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable

@@ -311,3 +311,66 @@ def test_rank_exit_only_for_a_sparse_schur_complement():
     qp = normalize(*problem.unpack())
     assert qp.m < 500 and RANK_DEFICIT_MAX < 187
     assert solve_dual(qp, Settings(), rank_exit=True).status == "optimal"
+
+
+def narrow_staircase_problem(seed: int, q_scale: float, m: int = 600) -> qpsolvers.Problem:
+    """m banded rows on m + 2 variables, P / 100 and q times ``q_scale``: nearly an LP.
+
+    Found in session 7 while testing the rank exit of the dual iteration: 17
+    of 18 such problems (3 seeds, q_scale 30, 300 and 3000, m = 600 and
+    1500) ended ``max_iter`` or ``stalled``. The first dual step leaves S
+    short of rank by hundreds; the proximal steps then free one or two
+    bounds each (186 to 830 steps), and |y| reaches 1e4 to 1e8. Since
+    session 8 all 18 are solved: the augmented Lagrangian's closest iterate
+    crosses over (one bound wrong), the default ``max_iter`` grows with n,
+    and a stalled dual iteration crosses over too.
+    """
+    base = staircase_problem(seed, m, per_row=1)
+    return qpsolvers.Problem(
+        base.P * 1e-2, base.q * q_scale, A=base.A, b=base.b, lb=base.lb, ub=base.ub
+    )
+
+
+def _assert_matches_clarabel(problem: qpsolvers.Problem, sol: qpsolvers.Solution) -> None:
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
+    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
+    assert peer.found
+    assert abs(sol.obj - peer.obj) <= 1e-9 * max(1.0, abs(peer.obj))
+
+
+@pytest.mark.parametrize(
+    "seed, q_scale, how",
+    [
+        (0, 30.0, "crossover"),  # the augmented Lagrangian stops one bound away
+        (0, 300.0, "augmented_polish"),  # 333 dual steps: more than 200
+        (1, 3000.0, "crossover"),  # the dual iteration stalls one bound away
+    ],
+)
+def test_narrow_staircase_solves(seed, q_scale, how):
+    problem = narrow_staircase_problem(seed, q_scale)
+    sol = solve(problem)
+    assert sol.found and how in sol.extras["safeguards"]
+    _assert_matches_clarabel(problem, sol)
+
+
+def test_narrow_staircase_keeps_a_lowered_max_iter():
+    # 333 steps needed; 200 given: the caller's budget holds.
+    sol = solve(narrow_staircase_problem(0, 300.0), max_iter=200)
+    assert not sol.found and sol.x is None and sol.extras["status"] == "max_iter"
+
+
+def test_augmented_solve_refines_rows_beside_large_multipliers():
+    # |y| = 2.6e4 beside a P of 1e-3: LU alone leaves the rows at 5e-13 of
+    # their terms (3x the dual iteration's tolerance in its row scaling).
+    problem = narrow_staircase_problem(0, 30.0)
+    sol = solve(problem)
+    assert sol.found
+    qp = normalize(*problem.unpack())
+    free = np.ones(qp.n, dtype=bool)
+    free[sol.extras["active_set"].lb_indices + sol.extras["active_set"].ub_indices] = False
+    bottom = qp.b - qp.A[:, ~free] @ sol.x[~free]
+    A_F = qp.A[:, free]
+    x_F, y = solve_augmented(qp.diag[free], A_F, -qp.q[free], bottom)
+    assert np.abs(y).max() > 1e4
+    size = abs(A_F) @ np.abs(x_F) + np.abs(bottom)
+    assert np.max(np.abs(A_F @ x_F - bottom) / size) <= 1e-14
