@@ -24,7 +24,8 @@ polish and the acceptance test on the original one.
 
 Unlike the dual partitioning iteration on a lifted problem (``_proximal``),
 nothing here densifies P: a step costs one sparse LU of an (n + m) matrix with
-the nonzeros of P and A. It is a first attempt only: its answer is the exact
+the nonzeros of P and A, or a low-rank update of the last one
+(``_alm_system.NewtonSystem``). It is a first attempt only: its answer is the exact
 KKT solution of a partition it identifies (``_polish.polish``, or the
 active-set steps of ``_crossover`` from there), accepted only when the
 original problem's relative residuals meet ``Settings.tol``. When it does
@@ -47,9 +48,9 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse as spa
-import scipy.sparse.linalg as spla
 
 from ._active_set import Result, Settings
+from ._alm_system import NewtonSystem
 from ._box import Partition
 from ._crossover import crossover
 from ._polish import POLISH_BELOW, candidate_partitions, polish
@@ -112,11 +113,11 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     x0 :
         Starting point (clipped to the box).
     """
-    P = spa.diags(qp.diag) if qp.diag is not None else qp.P
-    P, A, D, E = _equilibrated(spa.csc_matrix(P), spa.csc_matrix(qp.A))
+    P = spa.csc_matrix(spa.diags(qp.diag) if qp.diag is not None else qp.P)
+    original = _with_sparse_P(qp, P)
+    P, A, D, E = _equilibrated(P, spa.csc_matrix(qp.A))
     n, m = qp.n, qp.m
     system = NewtonSystem(P, A)
-    original = qp
     qp = dataclasses.replace(
         qp, P=None, diag=None, q=D * qp.q, A=A, b=E * qp.b, lb=qp.lb / D, ub=qp.ub / D
     )
@@ -216,6 +217,23 @@ def _last_crossover(qp, closest: tuple, crossings: int, tol: float) -> tuple | N
     return (crossed[3], *crossed[:3], "crossover")
 
 
+# Largest density of a dense-stored P that the polish and crossover get as sparse.
+SPARSE_P_DENSITY = 0.1
+
+
+def _with_sparse_P(qp, P: spa.csc_matrix):
+    """The problem with a sparse P for the polish and crossover, if P is dense but sparse.
+
+    Validation stores a semidefinite P dense (the proximal loop's working form
+    needs it); each exact solve of the polish and crossover then indexed and
+    converted that dense P: 11 ms a solve on QSCSD8 (n = 2750, 4880 nonzeros),
+    2.2 s of its 6.8 s.
+    """
+    if qp.P is None or spa.issparse(qp.P) or P.nnz > SPARSE_P_DENSITY * qp.n**2:
+        return qp
+    return dataclasses.replace(qp, P=P)
+
+
 def _found(accepted: tuple, newton: int) -> Result:
     pres, x, y, part, how = accepted
     return Result("optimal", x, y, newton, part, ["alm", how], residual=pres)
@@ -244,72 +262,6 @@ def _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit: int):
         curvature = float(d @ (P @ d) + rho * (d @ d) + Ad @ (sigma * Ad))
         x = x + _exact_step(w, d, qp.lb, qp.ub, tau, float(smooth @ d), curvature) * d
     return x, limit
-
-
-class NewtonSystem:
-    """The matrices [[P + diag(shift), A'], [A, -diag(1/sigma)]] of the Newton steps.
-
-    Only the diagonal changes from step to step, so the structure is worked
-    out once: the pattern (every diagonal entry stored), and the symmetric
-    fill-reducing order that SuperLU's first factorisation chose, which
-    later steps reuse. Measured on QBANDM, a step's assembly by ``bmat``
-    took 2.3 ms of 5.6, and the order half of each 3.6 ms LU. The factors
-    then round differently from fresh ones: that changed which of QGROW7,
-    15 and 22 pass qpsolvers' gap test (see docs/results_maros.md), and
-    QSCSD8's partition then needed its third crossover (``CROSSINGS``).
-    """
-
-    def __init__(self, P, A):
-        n, m = P.shape[0], A.shape[0]
-        self.P, self.A = P, A
-        # P + I: P's diagonal is >= 0 (semidefinite), so no entry cancels.
-        pattern = spa.bmat([[P + spa.eye(n), A.T], [A, -spa.eye(m)]], format="csc")
-        pattern.sort_indices()
-        rows, columns = pattern.indices, np.repeat(np.arange(n + m), np.diff(pattern.indptr))
-        self.diagonal = np.flatnonzero(rows == columns)
-        self.base = pattern.data.copy()
-        self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
-        self.pattern = pattern
-        # Once known: the order, and where each entry of the reordered matrix comes from.
-        self.order: np.ndarray | None = None
-        self.source: np.ndarray | None = None
-        self.reordered: spa.csc_matrix | None = None
-
-    def direction(self, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
-        """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0], or None."""
-        n, m = grad.shape[0], sigma.shape[0]
-        data = self.base.copy()
-        data[self.diagonal] += np.concatenate([shift, -1.0 / sigma])
-        rhs = np.concatenate([-grad, np.zeros(m)])
-        # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
-        options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        try:
-            if self.order is None:
-                K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
-                lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", **options)
-                self._reorder(lu)
-                return lu.solve(rhs)[:n]
-            K = self.reordered
-            K.data = data[self.source]
-            sol = np.empty(n + m)
-            sol[self.order] = spla.splu(K, permc_spec="NATURAL", **options).solve(rhs[self.order])
-        except RuntimeError:  # exactly singular
-            return None
-        return sol[:n]
-
-    def _reorder(self, lu) -> None:
-        """Keep the symmetric order of ``lu`` (rows and columns alike: diagonal pivots)."""
-        if not np.array_equal(lu.perm_r, lu.perm_c):
-            return
-        order = np.argsort(lu.perm_c)
-        # Entry positions as data, offset by one: an explicit 0 could be dropped.
-        tagged = spa.csc_matrix(
-            (np.arange(1.0, self.base.size + 1.0), self.pattern.indices, self.pattern.indptr)
-        )
-        reordered = tagged[order][:, order].tocsc()
-        reordered.sort_indices()
-        self.source = reordered.data.astype(np.int64) - 1
-        self.order, self.reordered = order, reordered
 
 
 def _exact_step(w, d, lb, ub, tau: float, slope: float, curvature: float) -> float:

@@ -14,6 +14,7 @@ from scipy.optimize import minimize_scalar
 import qpsolvers_partition  # noqa: F401 - registers "partition"
 from comparisons.corpora import maros
 from qpsolvers_partition import _alm
+from qpsolvers_partition._alm_system import NewtonSystem
 
 
 def _phi(qp, P, A, x, y, z, sigma, tau, rho, anchor):
@@ -87,7 +88,7 @@ def test_newton_system_reuses_its_structure_exactly(seed):
     F = spa.random(n, 8, density=0.3, random_state=seed, format="csc")
     P = spa.csc_matrix(F @ F.T)  # semidefinite, with some zero diagonal entries
     A = spa.random(m, n, density=0.15, random_state=seed + 100, format="csc")
-    system = _alm.NewtonSystem(P, A)
+    system = NewtonSystem(P, A)
     for _ in range(4):
         # Well conditioned, so that a wrong entry shows and rounding does not.
         shift = rng.uniform(1.0, 100.0, n)
@@ -98,6 +99,35 @@ def test_newton_system_reuses_its_structure_exactly(seed):
         expected = spla.spsolve(K, np.concatenate([-grad, np.zeros(m)]))[:n]
         assert np.abs(d - expected).max() <= 1e-12 * np.abs(expected).max()
     assert system.order is not None  # the later steps did reuse the order
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_newton_system_low_rank_steps_solve_their_system(seed):
+    # A few diagonal entries change between steps (bounds entering or leaving
+    # the active set): the last factor and Woodbury's formula must give the
+    # same direction as a fresh factorisation of the new matrix.
+    rng = np.random.default_rng(seed)
+    n, m = 40, 15
+    F = spa.random(n, 8, density=0.3, random_state=seed, format="csc")
+    P = spa.csc_matrix(F @ F.T)
+    A = spa.random(m, n, density=0.15, random_state=seed + 100, format="csc")
+    system = NewtonSystem(P, A)
+    shift = rng.uniform(1.0, 100.0, n)
+    sigma = 10.0 ** rng.uniform(0, 3, m)
+    factorisations = 0
+    for step in range(8):
+        if step:
+            changed = rng.choice(n, size=int(rng.integers(1, 4)), replace=False)
+            shift = shift.copy()
+            shift[changed] += rng.choice([-1.0, 1.0], changed.size) * 0.5 * shift[changed]
+        grad = rng.standard_normal(n)
+        before = system._solve
+        d = system.direction(shift, sigma, grad)
+        factorisations += system._solve is not before
+        K = spa.bmat([[P + spa.diags(shift), A.T], [A, spa.diags(-1.0 / sigma)]], format="csc")
+        expected = spla.spsolve(K, np.concatenate([-grad, np.zeros(m)]))[:n]
+        assert np.abs(d - expected).max() <= 1e-11 * np.abs(expected).max()
+    assert factorisations < 8 and system._columns  # the later steps were updates
 
 
 # Each solved by the augmented Lagrangian path, to qpbenchmark's high accuracy:

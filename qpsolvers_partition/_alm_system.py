@@ -1,0 +1,175 @@
+"""The Newton systems of the augmented Lagrangian (``_alm``), factored and updated.
+
+Each semismooth Newton step of ``_alm`` solves the quasi-definite system
+
+    [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0],
+
+whose diagonal alone changes from step to step: ``shift`` with the bounds in
+the active set, ``sigma`` with the row penalties.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as spa
+import scipy.sparse.linalg as spla
+
+# Changed diagonal entries up to which a step reuses the last factor, the
+# residual (relative to the largest term of the system) such a solve must
+# reach at least, and how far it may round worse than the factor did.
+LOW_RANK_MAX = 16
+LOW_RANK_TOL = 1e-13
+LOW_RANK_SLACK = 2.0
+
+
+class NewtonSystem:
+    """The matrices [[P + diag(shift), A'], [A, -diag(1/sigma)]] of the Newton steps.
+
+    Only the diagonal changes from step to step, so the structure is worked
+    out once: the pattern (every diagonal entry stored), and the symmetric
+    fill-reducing order that SuperLU's first factorisation chose, which
+    later steps reuse. Measured on QBANDM, a step's assembly by ``bmat``
+    took 2.3 ms of 5.6, and the order half of each 3.6 ms LU. The factors
+    then round differently from fresh ones: that changed which of QGROW7,
+    15 and 22 pass qpsolvers' gap test (see docs/results_maros.md), and
+    QSCSD8's partition then needed its third crossover (``CROSSINGS``).
+
+    Between factorisations a step whose diagonal differs from the factored
+    one in at most ``LOW_RANK_MAX`` entries is solved with the last factor
+    and the Sherman-Morrison-Woodbury formula: on LP-like problems one or two
+    bounds change a step (median 1-5 on QGROW*, QSCSD*, GOULDQP2, QBANDM),
+    and a solve with the factor costs a twentieth of a factorisation. Such a
+    solve (one refinement step allowed) is kept only if its residual is
+    within ``LOW_RANK_SLACK`` of the last factorisation's own (1e-9 to 1e-7
+    of the largest term at large penalties); otherwise K is factored anew.
+    Measured (one core): QGROW22 3.6 -> 2.3 s, QGROW15 1.8 -> 1.1 s, QSCSD6
+    1.05 -> 0.74 s, and 673 -> 106 factorisations on QGROW22.
+    """
+
+    def __init__(self, P, A):
+        n, m = P.shape[0], A.shape[0]
+        self.P, self.A = P, A
+        # P + I: P's diagonal is >= 0 (semidefinite), so no entry cancels.
+        pattern = spa.bmat([[P + spa.eye(n), A.T], [A, -spa.eye(m)]], format="csc")
+        pattern.sort_indices()
+        rows, columns = pattern.indices, np.repeat(np.arange(n + m), np.diff(pattern.indptr))
+        self.diagonal = np.flatnonzero(rows == columns)
+        self.base = pattern.data.copy()
+        self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
+        self.pattern = pattern
+        # Once known: the order, and where each entry of the reordered matrix comes from.
+        self.order: np.ndarray | None = None
+        self.source: np.ndarray | None = None
+        self.reordered: spa.csc_matrix | None = None
+        # The last factorisation: its solve, its diagonal, and K^-1 e_i of updated entries.
+        self._solve = None
+        self._factored: np.ndarray | None = None
+        self._columns: dict = {}
+        self._accuracy = LOW_RANK_TOL
+
+    def direction(self, shift: np.ndarray, sigma: np.ndarray, grad: np.ndarray):
+        """d from [[P + diag(shift), A'], [A, -diag(1/sigma)]] [d; u] = [-grad; 0], or None."""
+        n, m = grad.shape[0], sigma.shape[0]
+        extra = np.concatenate([shift, -1.0 / sigma])
+        rhs = np.concatenate([-grad, np.zeros(m)])
+        data = self.base.copy()
+        data[self.diagonal] += extra
+        if self._solve is not None:
+            sol = self._low_rank_solve(data, extra, rhs)
+            if sol is not None:
+                return sol[:n]
+        sol = self._factor(data, rhs)
+        if sol is None:
+            return None
+        self._factored = extra
+        self._columns = {}
+        # What a low-rank solve must match: this factor's own residual (the
+        # systems of large penalties leave 1e-9 to 1e-7 of their terms).
+        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
+        size = float((abs(K) @ np.abs(sol) + np.abs(rhs)).max(initial=0.0))
+        error = float(np.abs(K @ sol - rhs).max(initial=0.0))
+        self._accuracy = max(
+            LOW_RANK_TOL, LOW_RANK_SLACK * error / max(size, np.finfo(float).tiny)
+        )
+        return sol[:n]
+
+    def _factor(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        """Factor K (its diagonal in ``data``), keep the solve, and return K^-1 rhs."""
+        # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
+        options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        try:
+            if self.order is None:
+                K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
+                lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", **options)
+                self._solve = lu.solve
+                self._reorder(lu)
+                return lu.solve(rhs)
+            K = self.reordered
+            K.data = data[self.source]
+            lu = spla.splu(K, permc_spec="NATURAL", **options)
+        except RuntimeError:  # exactly singular
+            self._solve = None
+            return None
+        order = self.order
+
+        def solve(r: np.ndarray) -> np.ndarray:
+            out = np.empty_like(r)
+            out[order] = lu.solve(r[order])
+            return out
+
+        self._solve = solve
+        return solve(rhs)
+
+    def _low_rank_solve(self, data: np.ndarray, extra: np.ndarray, rhs: np.ndarray):
+        """K^-1 rhs from the last factor of K - U diag(delta) U', or None (refactor).
+
+        Woodbury: with Z = K0^-1 U, K^-1 r = w - Z (diag(1/delta) + U'Z)^-1 U'w,
+        w = K0^-1 r. The answer is kept only if it solves K to rounding.
+        """
+        delta = extra - self._factored
+        changed = np.flatnonzero(delta)
+        if changed.size > LOW_RANK_MAX:
+            return None
+        for i in changed:
+            if i not in self._columns:
+                unit = np.zeros(rhs.shape[0])
+                unit[i] = 1.0
+                self._columns[i] = self._solve(unit)
+        Z = np.column_stack([self._columns[i] for i in changed]) if changed.size else None
+        try:
+            inverse = (
+                np.linalg.inv(np.diag(1.0 / delta[changed]) + Z[changed]) if changed.size else None
+            )
+        except np.linalg.LinAlgError:
+            return None
+
+        def solve(r: np.ndarray) -> np.ndarray:
+            w = self._solve(r)
+            return w if Z is None else w - Z @ (inverse @ w[changed])
+
+        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
+        absK = abs(K)
+        w = solve(rhs)
+        # One refinement step: the update rounds a little worse than a fresh factor.
+        for refined in (False, True):
+            residual = rhs - K @ w
+            size = float((absK @ np.abs(w) + np.abs(rhs)).max(initial=0.0))
+            if float(np.abs(residual).max(initial=0.0)) <= self._accuracy * size:
+                return w
+            if not refined:
+                w = w + solve(residual)
+        return None
+
+    def _reorder(self, lu) -> None:
+        """Keep the symmetric order of ``lu`` (rows and columns alike: diagonal pivots)."""
+        if not np.array_equal(lu.perm_r, lu.perm_c):
+            return
+        order = np.argsort(lu.perm_c)
+        # Entry positions as data, offset by one: an explicit 0 could be dropped.
+        tagged = spa.csc_matrix(
+            (np.arange(1.0, self.base.size + 1.0), self.pattern.indices, self.pattern.indptr)
+        )
+        reordered = tagged[order][:, order].tocsc()
+        reordered.sort_indices()
+        self.source = reordered.data.astype(np.int64) - 1
+        self.order, self.reordered = order, reordered
