@@ -313,15 +313,24 @@ def _equilibrated(P, A):
 
     Rows and columns of the scaled matrix have max-norms near 1: QGROW's x
     reaches 1e6, and unscaled its semismooth Newton steps crossed one bound
-    at a time.
+    at a time. The steps scale the entries' magnitudes in place, in the
+    order of the matrix products (so D and E are the same to the last bit):
+    with a product of sparse matrices per step they took 20 ms of a 29 ms
+    solve of TAME (n = 2).
     """
     n, m = P.shape[0], A.shape[0]
     D, E = np.ones(n), np.ones(m)
+    P, A = spa.csc_matrix(P), spa.csc_matrix(A)
+    rows_of_A = spa.csr_matrix(A)
+    p_rows, p_cols, p_abs = P.indices, _columns_of(P), np.abs(P.data)
+    a_rows, a_cols, a_abs = A.indices, _columns_of(A), np.abs(A.data)
+    r_rows, r_cols, r_abs = _columns_of(rows_of_A), rows_of_A.indices, np.abs(rows_of_A.data)
     for _ in range(RUIZ_STEPS):
-        Ps = spa.diags(D) @ P @ spa.diags(D)
-        As = spa.diags(E) @ A @ spa.diags(D)
-        cols = np.maximum(_column_max(Ps), _column_max(As))
-        rows = _column_max(As.T)
+        cols = np.maximum(
+            _segment_max((D[p_rows] * p_abs) * D[p_cols], P.indptr),
+            _segment_max((E[a_rows] * a_abs) * D[a_cols], A.indptr),
+        )
+        rows = _segment_max((E[r_rows] * r_abs) * D[r_cols], rows_of_A.indptr)
         D /= np.sqrt(np.where(cols > 0.0, cols, 1.0))
         E /= np.sqrt(np.where(rows > 0.0, rows, 1.0))
     Ps = spa.csc_matrix(spa.diags(D) @ P @ spa.diags(D))
@@ -329,8 +338,15 @@ def _equilibrated(P, A):
     return Ps, As, D, E
 
 
-def _column_max(M) -> np.ndarray:
-    """max |M_ij| over i for each column j (0 for an empty column, or no rows)."""
-    if M.shape[0] == 0:
-        return np.zeros(M.shape[1])
-    return abs(M).max(axis=0).toarray().ravel()
+def _columns_of(M) -> np.ndarray:
+    """The outer index of each stored entry of a CSC (column) or CSR (row) matrix."""
+    return np.repeat(np.arange(M.indptr.size - 1), np.diff(M.indptr))
+
+
+def _segment_max(values: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """max of values[indptr[j]:indptr[j + 1]] for each j (0 where empty)."""
+    out = np.zeros(indptr.size - 1)
+    nonempty = np.flatnonzero(np.diff(indptr) > 0)
+    if nonempty.size:
+        out[nonempty] = np.maximum.reduceat(values, indptr[nonempty])
+    return out

@@ -156,11 +156,18 @@ def _stored_offdiagonal_nonzero(P: spa.csr_matrix) -> bool:
     return bool(P.data[P.indices != rows].any())
 
 
+# Largest sparse, non-diagonal P analysed and factored dense: the sparse
+# factorisations' overhead dominates below (measured, random sparse definite
+# P with m = n/4: dense 4x faster at n = 100, 1.7x at 400, even at 800;
+# Maros DUAL1-4, n = 75-111: 13-19 ms sparse, 2-4 ms dense).
+DENSE_P_MAX_N = 400
+
+
 def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool, float]:
     """Split P into its diagonal (when diagonal) or a symmetric matrix.
 
-    A sparse P that is definite stays sparse (CSC); any other P is returned
-    as a dense array.
+    A sparse P that is definite and larger than ``DENSE_P_MAX_N`` stays
+    sparse (CSC); any other P is returned as a dense array.
 
     The diagonal test reads each off-diagonal entry once and comes first: NaN
     is nonzero, so a diagonal verdict leaves only the diagonal to check.
@@ -176,11 +183,13 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool, f
         _check_finite(P.data, "P")
         if not _stored_offdiagonal_nonzero(P):
             return _diagonal_curvature(P.diagonal().copy())
-        # A definite P stays sparse (its box QPs factor sparse P_FF); a
-        # semidefinite or doubtful one gets the dense analysis below.
-        definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
-        if definite is not None:
-            return None, definite, False, 0.0
+        # A definite P stays sparse (its box QPs factor sparse P_FF), unless
+        # it is small; a semidefinite or doubtful one gets the dense analysis
+        # below.
+        if P.shape[0] > DENSE_P_MAX_N:
+            definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
+            if definite is not None:
+                return None, definite, False, 0.0
         P = P.toarray()
     if not _offdiagonal_nonzero(P):
         return _diagonal_curvature(P.diagonal().copy())

@@ -8,6 +8,7 @@ import qpsolvers
 import scipy.sparse as spa
 from problems import PEERS, kkt_rel, qpsolvers_kkt_rel, random_problem, solve, staircase_problem
 
+from qpsolvers_partition import _validation
 from qpsolvers_partition._box import Partition
 from qpsolvers_partition._kkt import factor_reduced, factor_shifted, solve_augmented, weighted_gram
 from qpsolvers_partition._sparse_curvature import (
@@ -98,8 +99,10 @@ def with_P(problem: qpsolvers.Problem, P, sparse: bool) -> qpsolvers.Problem:
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_sparse_nondiagonal_P_stays_sparse_and_matches_dense(seed):
-    # A large load puts many variables on bounds: the box QPs pivot.
+def test_sparse_nondiagonal_P_stays_sparse_and_matches_dense(seed, monkeypatch):
+    # A large load puts many variables on bounds: the box QPs pivot. The
+    # sparse path is kept at this small size to test it cheaply.
+    monkeypatch.setattr(_validation, "DENSE_P_MAX_N", 0)
     base = random_problem(seed, 80, 12, redundant=1, fixed=2, infinite=0.2, load=3.0)
     P = sparse_definite_P(seed, 80, 0.03)
     sparse_problem = with_P(base, P, sparse=True)
@@ -374,3 +377,13 @@ def test_augmented_solve_refines_rows_beside_large_multipliers():
     assert np.abs(y).max() > 1e4
     size = abs(A_F) @ np.abs(x_F) + np.abs(bottom)
     assert np.max(np.abs(A_F @ x_F - bottom) / size) <= 1e-14
+
+
+def test_small_sparse_definite_P_is_factored_dense():
+    # Below DENSE_P_MAX_N the sparse factorisations cost more than they save.
+    base = random_problem(0, 80, 12, load=3.0)
+    P = sparse_definite_P(0, 80, 0.03)
+    qp = normalize(*with_P(base, P, sparse=True).unpack())
+    assert isinstance(qp.P, np.ndarray) and not qp.singular
+    dense, sparse = solve(with_P(base, P, sparse=False)), solve(with_P(base, P, sparse=True))
+    assert sparse.found and np.abs(sparse.x - dense.x).max() <= 1e-12
