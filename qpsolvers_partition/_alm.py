@@ -135,6 +135,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     best, stalls, unconverged = np.inf, 0, 0
     crossings = 0
     closest = (np.inf, None, None, None)
+    definite = not original.singular
     for k in range(1, MAX_OUTER + 1):
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
         x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
@@ -158,6 +159,11 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         found = []
         candidates = candidate_partitions(original, x_orig, new_part, True, res)
         for candidate in candidates:
+            if definite and accepted is not None and _same(candidate, accepted[3]):
+                # x is unique on a partition when P is definite: polished
+                # again it would only round differently (CONT-200: 1.1e-14,
+                # 1.05e-14, 8.8e-15, at 1.8 s each).
+                continue
             polished = polish(original, x_orig, candidate, y_orig)
             if polished is not None:
                 pres = partition_residual(original, *polished, candidate)
@@ -232,6 +238,10 @@ def _with_sparse_P(qp, P: spa.csc_matrix):
     if qp.P is None or spa.issparse(qp.P) or P.nnz > SPARSE_P_DENSITY * qp.n**2:
         return qp
     return dataclasses.replace(qp, P=P)
+
+
+def _same(a: Partition, b: Partition) -> bool:
+    return np.array_equal(a.lower, b.lower) and np.array_equal(a.upper, b.upper)
 
 
 def _found(accepted: tuple, newton: int) -> Result:

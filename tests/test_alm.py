@@ -239,3 +239,25 @@ def test_rank_deficient_problem_solved_by_alm_matches_dual_iteration():
     np.testing.assert_allclose(sol.x, dual.x, rtol=0, atol=1e-10)
     np.testing.assert_allclose(sol.y, dual.y, rtol=1e-8, atol=1e-8)
     np.testing.assert_allclose(sol.z_box, dual.z_box, rtol=1e-8, atol=1e-8)
+
+
+def test_a_definite_accepted_partition_is_not_polished_again(monkeypatch):
+    # With P definite, x is unique on a partition: while the iteration waits
+    # for a polish at rounding level (EXACT = 0 here, so it always waits),
+    # polishing the accepted partition again would only round it differently
+    # (CONT-200: 1.8 s a polish). Partitions that failed may be tried again.
+    monkeypatch.setattr(_alm, "EXACT", 0.0)
+    polished = []
+    original = _alm.polish
+
+    def counting(qp, x, part, y):
+        polished.append((part.lower.tobytes(), part.upper.tobytes()))
+        return original(qp, x, part, y)
+
+    monkeypatch.setattr(_alm, "polish", counting)
+    sol = _solve_maros("CONT-050")
+    n = sol.x.size
+    lower, upper = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    lower[sol.extras["active_set"].lb_indices] = True
+    upper[sol.extras["active_set"].ub_indices] = True
+    assert polished.count((lower.tobytes(), upper.tobytes())) == 1
