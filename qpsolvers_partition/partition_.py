@@ -31,15 +31,16 @@ from ._weakly_convex import solve_weakly_convex
 
 # The default iteration budget grows with the number of variables: on
 # LP-like problems (small P, large q) with few more variables than rows the
-# dual iteration frees one or two bounds a step, and sparse staircases with
-# n - m = 2 needed 186 to 790 steps at n = 602 and 1502 (a millisecond each).
+# dual iteration frees one or two bounds a step, as a simplex method pivots:
+# staircases with n - m = 2 needed 186 to 830 steps at n = 602 and 1502
+# (sparse), and up to 2.9n at n = 152 (dense), a millisecond each.
 MIN_DEFAULT_ITER = 200
-MAX_DEFAULT_ITER = 2000
+MAX_DEFAULT_ITER = 3000
 
 
 def default_max_iter(n: int) -> int:
-    """The ``max_iter`` used when none is given: 2n, within [200, 2000]."""
-    return min(max(MIN_DEFAULT_ITER, 2 * n), MAX_DEFAULT_ITER)
+    """The ``max_iter`` used when none is given: 3n, within [200, 3000]."""
+    return min(max(MIN_DEFAULT_ITER, 3 * n), MAX_DEFAULT_ITER)
 
 
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
@@ -68,7 +69,7 @@ def partition_solve_problem(
     verbose :
         Print an iteration log.
     settings :
-        ``max_iter`` (default 2n, within [200, 2000]), ``tol`` (relative equality tolerance per
+        ``max_iter`` (default 3n, within [200, 3000]), ``tol`` (relative equality tolerance per
         row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0) and
         ``active_set`` (a ``qpsolvers.ActiveSet`` seeding the fixed set).
 

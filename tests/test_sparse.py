@@ -325,8 +325,8 @@ def narrow_staircase_problem(seed: int, q_scale: float, m: int = 600) -> qpsolve
     short of rank by hundreds; the proximal steps then free one or two
     bounds each (186 to 830 steps), and |y| reaches 1e4 to 1e8. Since
     session 8 all 18 are solved: the augmented Lagrangian's closest iterate
-    crosses over (one bound wrong), the default ``max_iter`` grows with n,
-    and a stalled dual iteration crosses over too.
+    crosses over (one bound wrong), the default ``max_iter`` grows with n
+    (3n), and a stalled dual iteration crosses over too.
     """
     base = staircase_problem(seed, m, per_row=1)
     return qpsolvers.Problem(
@@ -353,6 +353,17 @@ def test_narrow_staircase_solves(seed, q_scale, how):
     problem = narrow_staircase_problem(seed, q_scale)
     sol = solve(problem)
     assert sol.found and how in sol.extras["safeguards"]
+    _assert_matches_clarabel(problem, sol)
+
+
+def test_dense_narrow_staircase_solves_within_the_default_max_iter():
+    # Dense: no rank exit, the dual iteration crawls all the way (503 steps).
+    base = narrow_staircase_problem(1, 3000.0, m=300)
+    problem = qpsolvers.Problem(
+        base.P.toarray(), base.q, A=base.A.toarray(), b=base.b, lb=base.lb, ub=base.ub
+    )
+    sol = solve(problem)
+    assert sol.found and sol.extras["iterations"] > 400
     _assert_matches_clarabel(problem, sol)
 
 
