@@ -325,7 +325,11 @@ def _bracketed(dual, it, d, lo, hi, s0, safeguards, prox):
 
 
 def solve_dual(
-    qp: BoxQP, settings: Settings, seed: Partition | None = None, rank_exit: bool = False
+    qp: BoxQP,
+    settings: Settings,
+    seed: Partition | None = None,
+    rank_exit: bool = False,
+    cross_over: bool = False,
 ) -> Result:
     """Run the globalised partitioning iteration on a validated QP.
 
@@ -338,6 +342,10 @@ def solve_dual(
     status ``RANK_DEFICIENT``. S is then singular by its rank, and stays so
     while more than n - m variables are fixed; the proximal steps that
     follow free a few variables each.
+
+    With ``cross_over``, a stalled iteration whose polish fails tries the
+    crossover of ``_crossover`` from its final partition (the definite path;
+    inside proximal subproblems a stall only means a retreat).
     """
     lean = None
     if _newton.compiled(qp) and not settings.verbose:
@@ -482,14 +490,25 @@ def solve_dual(
         # A partition a bound or two from the exact one, where the rounding of
         # large multipliers hides the way (|y| = 8e7 on an LP-like staircase,
         # one bound too many fixed): exact active-set steps from it.
-        part = it.point.partition
-        crossed = crossover(dual.qp, it.point.x, part, it.y * dual.row_scale, settings.tol)
-        if crossed is not None:
+        crossed = None
+        if cross_over:
+            y_orig = it.y * dual.row_scale
+            crossed = crossover(dual.qp, it.point.x, it.point.partition, y_orig, settings.tol)
+        # The crossover accepts a normwise residual: the rows must also meet
+        # this iteration's own test, each against its own terms.
+        if crossed is not None and _rows_within_tolerance(dual, crossed[0], settings):
             x, y, part, res = crossed
             safeguards = sorted(set(safeguards) | {"crossover"})
             return Result("optimal", x, y, k, part, safeguards, residual=res)
         return _result("stalled", dual, it, k, safeguards, residual=res)
     return _result("max_iter", dual, it, k, safeguards, residual=res)
+
+
+def _rows_within_tolerance(dual: DualProblem, x: np.ndarray, settings: Settings) -> bool:
+    """Whether each row of A x = b meets the stopping test of :meth:`DualProblem.row_tolerance`."""
+    size = dual.absA @ np.abs(x) + dual.abs_b
+    tolerance = settings.tol * size + dual.tolerance_floor(settings)
+    return bool((np.abs(dual.A @ x - dual.b) <= tolerance).all())
 
 
 def _refinement_factor(S, free_count: int):

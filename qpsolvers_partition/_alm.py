@@ -330,7 +330,10 @@ def _equilibrated(P, A):
     """
     n, m = P.shape[0], A.shape[0]
     D, E = np.ones(n), np.ones(m)
-    P, A = spa.csc_matrix(P), spa.csc_matrix(A)
+    # Duplicates summed, as the products did (validation may keep them).
+    P, A = spa.csc_matrix(P, copy=True), spa.csc_matrix(A, copy=True)
+    P.sum_duplicates()
+    A.sum_duplicates()
     rows_of_A = spa.csr_matrix(A)
     p_rows, p_cols, p_abs = P.indices, _columns_of(P), np.abs(P.data)
     a_rows, a_cols, a_abs = A.indices, _columns_of(A), np.abs(A.data)

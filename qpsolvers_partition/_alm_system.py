@@ -37,13 +37,18 @@ class NewtonSystem:
     Between factorisations a step whose diagonal differs from the factored
     one in at most ``LOW_RANK_MAX`` entries is solved with the last factor
     and the Sherman-Morrison-Woodbury formula: on LP-like problems one or two
-    bounds change a step (median 1-5 on QGROW*, QSCSD*, GOULDQP2, QBANDM),
-    and a solve with the factor costs a twentieth of a factorisation. Such a
-    solve (one refinement step allowed) is kept only if its residual is
-    within ``LOW_RANK_SLACK`` of the last factorisation's own (1e-9 to 1e-7
-    of the largest term at large penalties); otherwise K is factored anew.
-    Measured (one core): QGROW22 3.6 -> 2.3 s, QGROW15 1.8 -> 1.1 s, QSCSD6
-    1.05 -> 0.74 s, and 673 -> 106 factorisations on QGROW22.
+    bounds change a step (median 1-5 on QGROW*, QSCSD*, GOULDQP2, QBANDM).
+    A whole low-rank step (new columns of Z, the solve, the residual test)
+    cost 0.3 to 1.1 factorisations in a review's measurement (GOULDQP2 0.83
+    against 0.77 ms, QGROW22 1.67 against 5.2 ms), and fewer steps are
+    needed overall. Such a solve (one refinement step allowed) is kept only
+    if its relative residual is at most max(``LOW_RANK_TOL``,
+    ``LOW_RANK_SLACK`` times the last factorisation's own; 1e-9 to 1e-7 of
+    the largest term at large penalties); otherwise K is factored anew. The
+    Newton directions only guide the iteration: answers are checked on the
+    original problem. Measured (one core): QGROW22 3.6 -> 2.3 s, QGROW15
+    1.8 -> 1.1 s, QSCSD6 1.05 -> 0.74 s, and 673 -> 106 factorisations on
+    QGROW22.
     """
 
     def __init__(self, P, A):
@@ -57,6 +62,11 @@ class NewtonSystem:
         self.base = pattern.data.copy()
         self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
         self.pattern = pattern
+        # K = off + diag(base diagonal + extra): residuals without assembling K.
+        self._off = spa.csc_matrix((self.base.copy(), pattern.indices, pattern.indptr))
+        self._off.data[self.diagonal] = 0.0
+        self._abs_off = abs(self._off)
+        self._base_diagonal = np.concatenate([P.diagonal(), np.zeros(m)])
         # Once known: the order, and where each entry of the reordered matrix comes from.
         self.order: np.ndarray | None = None
         self.source: np.ndarray | None = None
@@ -72,12 +82,12 @@ class NewtonSystem:
         n, m = grad.shape[0], sigma.shape[0]
         extra = np.concatenate([shift, -1.0 / sigma])
         rhs = np.concatenate([-grad, np.zeros(m)])
-        data = self.base.copy()
-        data[self.diagonal] += extra
         if self._solve is not None:
-            sol = self._low_rank_solve(data, extra, rhs)
+            sol = self._low_rank_solve(extra, rhs)
             if sol is not None:
                 return sol[:n]
+        data = self.base.copy()
+        data[self.diagonal] += extra
         sol = self._factor(data, rhs)
         if sol is None:
             return None
@@ -85,13 +95,17 @@ class NewtonSystem:
         self._columns = {}
         # What a low-rank solve must match: this factor's own residual (the
         # systems of large penalties leave 1e-9 to 1e-7 of their terms).
-        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
-        size = float((abs(K) @ np.abs(sol) + np.abs(rhs)).max(initial=0.0))
-        error = float(np.abs(K @ sol - rhs).max(initial=0.0))
         self._accuracy = max(
-            LOW_RANK_TOL, LOW_RANK_SLACK * error / max(size, np.finfo(float).tiny)
+            LOW_RANK_TOL, LOW_RANK_SLACK * self._relative_residual(extra, sol, rhs)
         )
         return sol[:n]
+
+    def _relative_residual(self, extra: np.ndarray, w: np.ndarray, rhs: np.ndarray) -> float:
+        """max |K w - rhs| / max (|K| |w| + |rhs|), K's diagonal being base + extra."""
+        diagonal = self._base_diagonal + extra
+        error = np.abs(self._off @ w + diagonal * w - rhs).max(initial=0.0)
+        size = (self._abs_off @ np.abs(w) + np.abs(diagonal * w) + np.abs(rhs)).max(initial=0.0)
+        return float(error) / max(float(size), np.finfo(float).tiny)
 
     def _factor(self, data: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
         """Factor K (its diagonal in ``data``), keep the solve, and return K^-1 rhs."""
@@ -120,11 +134,12 @@ class NewtonSystem:
         self._solve = solve
         return solve(rhs)
 
-    def _low_rank_solve(self, data: np.ndarray, extra: np.ndarray, rhs: np.ndarray):
-        """K^-1 rhs from the last factor of K - U diag(delta) U', or None (refactor).
+    def _low_rank_solve(self, extra: np.ndarray, rhs: np.ndarray):
+        """K^-1 rhs from the last factor K0 of K - U diag(delta) U', or None (refactor).
 
         Woodbury: with Z = K0^-1 U, K^-1 r = w - Z (diag(1/delta) + U'Z)^-1 U'w,
-        w = K0^-1 r. The answer is kept only if it solves K to rounding.
+        w = K0^-1 r. The answer is kept only if its relative residual is at
+        most max(LOW_RANK_TOL, LOW_RANK_SLACK times the last factorisation's).
         """
         delta = extra - self._factored
         changed = np.flatnonzero(delta)
@@ -147,16 +162,13 @@ class NewtonSystem:
             w = self._solve(r)
             return w if Z is None else w - Z @ (inverse @ w[changed])
 
-        K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
-        absK = abs(K)
         w = solve(rhs)
         # One refinement step: the update rounds a little worse than a fresh factor.
         for refined in (False, True):
-            residual = rhs - K @ w
-            size = float((absK @ np.abs(w) + np.abs(rhs)).max(initial=0.0))
-            if float(np.abs(residual).max(initial=0.0)) <= self._accuracy * size:
+            if self._relative_residual(extra, w, rhs) <= self._accuracy:
                 return w
             if not refined:
+                residual = rhs - (self._off @ w + (self._base_diagonal + extra) * w)
                 w = w + solve(residual)
         return None
 

@@ -18,8 +18,10 @@ from ._polish import solve_on_partition
 from ._residuals import kkt_point, partition_residual, wrong_sign
 from ._validation import BoxQP
 
-# Active-set steps per crossover.
+# Active-set steps per crossover, and of them the frees of the weakest bound
+# of a partition without a solution (the narrow staircases needed 2).
 CROSSOVER_STEPS = 50
+WEAKEST_FREES = 3
 
 
 def crossover(
@@ -40,6 +42,7 @@ def crossover(
     """
     seen = set()
     x = np.clip(x, qp.lb, qp.ub)
+    weakest = 0
     for _ in range(CROSSOVER_STEPS):
         key = (part.lower.tobytes(), part.upper.tobytes())
         if key in seen:
@@ -67,9 +70,12 @@ def crossover(
                 return None
             # No solution on the partition and every sign right: free the
             # bound whose multiplier is nearest 0 (seen: a sparse staircase
-            # with n - m = 2, one bound too many fixed by the augmented
-            # Lagrangian, its multiplier 1e-5 of its terms).
-            wrong = _weakest_bound(qp, part, x, y, z_box)
+            # with n - m = 2, one or two bounds too many fixed by the
+            # augmented Lagrangian, multipliers 1e-5 of their terms). Only a
+            # few times: on an inconsistent A x = b no partition has a
+            # solution, and each free would cost an exact solve.
+            weakest += 1
+            wrong = _weakest_bound(qp, part, x, y, z_box) if weakest <= WEAKEST_FREES else None
             if wrong is None:
                 return None
         part = Partition(part.lower & ~wrong, part.upper & ~wrong)

@@ -39,7 +39,7 @@ MAX_DEFAULT_ITER = 3000
 
 
 def default_max_iter(n: int) -> int:
-    """The ``max_iter`` used when none is given: 3n, within [200, 3000]."""
+    """The ``max_iter`` of a definite P used when none is given: 3n, within [200, 3000]."""
     return min(max(MIN_DEFAULT_ITER, 3 * n), MAX_DEFAULT_ITER)
 
 
@@ -69,7 +69,8 @@ def partition_solve_problem(
     verbose :
         Print an iteration log.
     settings :
-        ``max_iter`` (default 3n, within [200, 3000]), ``tol`` (relative equality tolerance per
+        ``max_iter`` (default 3n within [200, 3000] for a definite P
+        without G, 200 otherwise), ``tol`` (relative equality tolerance per
         row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0) and
         ``active_set`` (a ``qpsolvers.ActiveSet`` seeding the fixed set).
 
@@ -131,7 +132,10 @@ def solve_with_curvature(
         # A seed from an earlier frame may name a bound that is now infinite.
         seed = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     options = Settings(verbose=verbose, **settings)
-    if "max_iter" not in settings:
+    definite = not (qp.nonconvexity or qp.singular)
+    if definite and "max_iter" not in settings:
+        # The proximal loops keep 200 for their subproblems, where a stall
+        # only means a retreat.
         options.max_iter = default_max_iter(qp.n)
     solve_start = time.perf_counter()
     try:
@@ -192,14 +196,15 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
 
     The augmented Lagrangian is also the last resort when the dual
     iteration ends ``stalled`` or ``max_iter``, unless ``max_iter`` was set
-    below its default (a budget, kept: real-time frames): with a diagonal P
+    below 200 (a budget, kept: real-time frames): with a diagonal P
     of condition 1e16 (``tests/test_known_failures.py``) the dual iteration
     failed 17 of 60 problems and the augmented Lagrangian solved 15 of them
     exactly, in 0.05-0.1 s each. The same holds for a non-diagonal definite P.
     """
-    result = solve_dual(qp, options, seed, rank_exit=seed is None)
+    result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True)
     rank_lost = result.status == RANK_DEFICIENT
-    budget = options.max_iter < default_max_iter(qp.n)
+    # Below the smallest default, as before the default grew with n.
+    budget = options.max_iter < MIN_DEFAULT_ITER
     failed = result.status in ("stalled", "max_iter") and not budget
     if not (rank_lost or failed):
         return result
@@ -208,7 +213,7 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     found = solve_alm(qp, options, np.zeros(qp.n))
     if found is not None:
         return _after(result, found)
-    return solve_dual(qp, options, seed) if rank_lost else result
+    return solve_dual(qp, options, seed, cross_over=True) if rank_lost else result
 
 
 def _after(tried: Result, found: Result) -> Result:
