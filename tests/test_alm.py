@@ -212,6 +212,30 @@ def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
     assert reached >= 36
 
 
+def test_crossover_on_inconsistent_rows_stops_after_a_few_solves(monkeypatch):
+    # A duplicated row whose b is off by 1e-6: no partition has a solution,
+    # so every sign looks right; the weakest bound is freed only a few times
+    # (without the cap a review measured 24-41 exact solves per crossover).
+    from qpsolvers_partition import _crossover
+    from qpsolvers_partition._validation import normalize
+
+    problem, exact, start = _perturbed_partition(0)
+    A = np.vstack([problem.A, problem.A[:1]])
+    b = np.concatenate([problem.b, problem.b[:1] + 1e-6 * (1.0 + abs(problem.b[0]))])
+    qp = normalize(problem.P, problem.q, None, None, A, b, problem.lb, problem.ub)
+    solves = []
+    original = _crossover.solve_on_partition
+
+    def counting(*args):
+        solves.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(_crossover, "solve_on_partition", counting)
+    y = np.concatenate([exact.y, [0.0]])
+    assert _crossover.crossover(qp, exact.x, start, y, 1e-12) is None
+    assert len(solves) <= 5
+
+
 def _cont050() -> qpsolvers.Problem:
     return next(iter(maros.load(max_n=5000, names={"CONT-050"}))).problem
 

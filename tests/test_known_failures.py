@@ -63,6 +63,13 @@ def test_a_lowered_max_iter_is_a_budget(seed, status):
     assert not sol.found and sol.extras["status"] == status
 
 
+def test_max_iter_of_200_keeps_the_last_resort():
+    # 200 was the default before it grew with n: given explicitly it is not
+    # a budget, and the augmented Lagrangian still runs after the dual.
+    sol = solve(wide_curvature_problem(2), max_iter=200)
+    assert sol.found and "alm" in sol.extras["safeguards"]
+
+
 def test_wide_curvature_failure_is_honest():
     problem = wide_curvature_problem(9)
     sol = solve(problem)
