@@ -96,6 +96,8 @@ EXTRA_ITERATIONS = 3
 # iterates, rounded one way, needed a third (at a residual of 3e-11); with
 # two, the augmented Lagrangian gave up and the fallback took 15 s, not 5.
 CROSSINGS = 4
+# Residual above which the iterate's partition is polished only if it repeats.
+POLISH_EARLY = 1e-2
 # The closest iterate's residual below which a failing iteration still tries
 # one crossover from it (above POLISH_BELOW, where none was tried).
 LAST_CROSSOVER_BELOW = 1e-4
@@ -136,6 +138,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     crossings = 0
     closest = (np.inf, None, None, None)
     definite = not original.singular
+    previous_part = Partition(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
     for k in range(1, MAX_OUTER + 1):
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
         x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
@@ -157,7 +160,12 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
         # LP-like variables sit at a bound with z = 0 (QSCSD8: 80 of them);
         # left free, the polish moves them along the face, out of the box.
         found = []
-        candidates = candidate_partitions(original, x_orig, new_part, True, res)
+        # Far from the solution (res above POLISH_EARLY) the iterate's own
+        # partition is polished only once it repeats: on CONT-101 the two
+        # polishes of changing partitions at res 0.1 failed at 1.2 s each.
+        repeated = res <= POLISH_EARLY or _same(new_part, previous_part)
+        previous_part = new_part
+        candidates = candidate_partitions(original, x_orig, new_part, repeated, res)
         for candidate in candidates:
             if definite and accepted is not None and _same(candidate, accepted[3]):
                 # x is unique on a partition when P is definite: polished

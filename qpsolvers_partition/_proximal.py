@@ -118,7 +118,7 @@ def solve_proximal(
         seeded = _polish_seed(qp, anchor, seed, settings)
         if seeded is not None:
             return seeded, {"proximal_iterations": 0, "rho": 0.0}
-    if qp.diag is None:
+    if qp.diag is None or _little_slack(qp):
         found = solve_alm(qp, settings, anchor)
         if found is not None:
             return found, {"proximal_iterations": 0, "rho": 0.0}
@@ -202,6 +202,18 @@ def solve_proximal(
     status = "max_iter" if k == MAX_OUTER and retreats <= MAX_RETREATS else "stalled"
     residual = best[0] if best is not None else np.inf
     return Result(status, None, None, inner, None, sorted(safeguards), residual=residual), info
+
+
+# A diagonal P with at most this many more variables than rows, relative to
+# the rows, goes to the augmented Lagrangian first: CONT-101 (n - m = 99,
+# m = 10098) took 225 proximal dual steps and 17-25 s, the augmented
+# Lagrangian 8.4 s. With more slack the proximal loop is faster (AUG2D,
+# AUG2DQP, AUG3D*, DTOC3: 1.1-3x) and AUG2D's answer is more accurate.
+LITTLE_SLACK = 0.05
+
+
+def _little_slack(qp: BoxQP) -> bool:
+    return qp.ineq is None and qp.n - qp.m <= LITTLE_SLACK * qp.m
 
 
 def _polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) -> Result | None:

@@ -285,3 +285,24 @@ def test_a_definite_accepted_partition_is_not_polished_again(monkeypatch):
     lower[sol.extras["active_set"].lb_indices] = True
     upper[sol.extras["active_set"].ub_indices] = True
     assert polished.count((lower.tobytes(), upper.tobytes())) == 1
+
+
+def test_far_from_the_solution_only_a_repeated_partition_is_polished(monkeypatch):
+    # Above POLISH_EARLY the iterate's own partition is polished only when it
+    # is the previous outer iteration's (CONT-101 spent 2.5 s on two failed
+    # polishes of changing partitions at residuals near 0.1).
+    calls = []
+    original = _alm.candidate_partitions
+
+    def recording(qp, x, part, repeated, res):
+        calls.append((res, repeated, part.lower.tobytes() + part.upper.tobytes()))
+        return original(qp, x, part, repeated, res)
+
+    monkeypatch.setattr(_alm, "candidate_partitions", recording)
+    _solve_maros("CVXQP1_S")
+    previous = None
+    for res, repeated, key in calls:
+        if res > _alm.POLISH_EARLY:
+            assert repeated == (key == previous)
+        previous = key
+    assert any(res > _alm.POLISH_EARLY for res, _, _ in calls)

@@ -398,3 +398,14 @@ def test_small_sparse_definite_P_is_factored_dense():
     assert isinstance(qp.P, np.ndarray) and not qp.singular
     dense, sparse = solve(with_P(base, P, sparse=False)), solve(with_P(base, P, sparse=True))
     assert sparse.found and np.abs(sparse.x - dense.x).max() <= 1e-12
+
+
+def test_singular_diagonal_P_with_little_slack_goes_to_the_augmented_lagrangian():
+    # n - m = 2 and a fifth of the variables without curvature: the proximal
+    # loop ended found=False on this one (and on 9 of 18 such staircases;
+    # on CONT-101 it took 225 steps, 17-25 s, against 8.4 s).
+    problem = staircase_problem(2, 600, per_row=1, flat=0.2)
+    sol = solve(problem)
+    assert sol.found and "alm" in sol.extras["safeguards"]
+    assert "proximal" not in sol.extras["safeguards"]
+    _assert_matches_clarabel(problem, sol)
