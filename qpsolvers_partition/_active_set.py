@@ -201,14 +201,13 @@ class DualProblem:
         """Absolute part of the row tolerance, in the scaled rows."""
         return settings.eps_abs * self.row_scale + np.finfo(float).tiny
 
-    def row_tolerance(self, it: _Iterate, settings: Settings, exact: bool = True) -> np.ndarray:
-        """Per-row tolerance: tol times the size of the terms of A_i x - b_i.
+    def row_tolerance(self, x: np.ndarray, settings: Settings, exact: bool = True) -> np.ndarray:
+        """Per-row tolerance at x: tol times the size of the terms of A_i x - b_i.
 
         ``exact=False`` bounds |A_i| |x| by row_sum_i max|x| (one max instead
         of a product with |A|): an upper bound, enough to tell that an iterate
         has not converged.
         """
-        x = it.point.x
         if exact:
             size = self.absA @ np.abs(x) + self.abs_b
         else:
@@ -411,10 +410,10 @@ def solve_dual(
     # The iterate at index k is the point after k + 1 Newton steps.
     for k in range(max(steps - 1, 0), settings.max_iter + 1):
         abs_g = np.abs(it.g)
-        tol = dual.row_tolerance(it, settings, exact=False)
+        tol = dual.row_tolerance(it.point.x, settings, exact=False)
         res = float((abs_g / tol).max()) if m else 0.0
         if res <= 1.0:
-            tol = dual.row_tolerance(it, settings, exact=True)
+            tol = dual.row_tolerance(it.point.x, settings, exact=True)
             res = float((abs_g / tol).max()) if m else 0.0
         if settings.verbose:
             free = int(it.point.partition.free.sum())
@@ -496,19 +495,18 @@ def solve_dual(
             crossed = crossover(dual.qp, it.point.x, it.point.partition, y_orig, settings.tol)
         # The crossover accepts a normwise residual: the rows must also meet
         # this iteration's own test, each against its own terms.
-        if crossed is not None and _rows_within_tolerance(dual, crossed[0], settings):
+        rows_met = (
+            crossed is not None
+            and (
+                np.abs(dual.A @ crossed[0] - dual.b) <= dual.row_tolerance(crossed[0], settings)
+            ).all()
+        )
+        if rows_met:
             x, y, part, res = crossed
             safeguards = sorted(set(safeguards) | {"crossover"})
             return Result("optimal", x, y, k, part, safeguards, residual=res)
         return _result("stalled", dual, it, k, safeguards, residual=res)
     return _result("max_iter", dual, it, k, safeguards, residual=res)
-
-
-def _rows_within_tolerance(dual: DualProblem, x: np.ndarray, settings: Settings) -> bool:
-    """Whether each row of A x = b meets the stopping test of :meth:`DualProblem.row_tolerance`."""
-    size = dual.absA @ np.abs(x) + dual.abs_b
-    tolerance = settings.tol * size + dual.tolerance_floor(settings)
-    return bool((np.abs(dual.A @ x - dual.b) <= tolerance).all())
 
 
 def _refinement_factor(S, free_count: int):
@@ -544,7 +542,7 @@ def _refined(dual: DualProblem, it: _Iterate, reduced, settings: Settings, res: 
     # trade the residual for a worse dual value (a y grown along null(S)).
     if trial.value < it.value - 1e3 * np.finfo(float).eps * abs(it.value):
         return None
-    trial_res = float((np.abs(trial.g) / dual.row_tolerance(trial, settings)).max())
+    trial_res = float((np.abs(trial.g) / dual.row_tolerance(trial.point.x, settings)).max())
     return (trial, trial_res) if trial_res < res else None
 
 
@@ -574,7 +572,7 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
         return None
     point = BoxPoint(x, part)
     polished = dual._iterate(y, c, point, None)
-    if not (np.abs(polished.g) <= dual.row_tolerance(polished, settings)).all():
+    if not (np.abs(polished.g) <= dual.row_tolerance(polished.point.x, settings)).all():
         return None
     return polished
 

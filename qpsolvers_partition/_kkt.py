@@ -214,9 +214,9 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
             # |y| = 4e4 beside a P of 1e-3 left A x = b 3x above its 1e-12
             # tolerance). Refinement with the same factor brings each row to
             # its own rounding level.
-            sol = _refine(K, abs(K) if sparse else np.abs(K), solve, rhs, sol)
-            if sol is None:
-                sol = solve(rhs)
+            refined = _refine(K, abs(K) if sparse else np.abs(K), solve, rhs, sol)
+            if refined is not None:
+                sol = refined
             return sol[:k], sol[k:]
     if spa.issparse(A_F) and m >= SPARSE_MIN_ROWS:
         return refined_solve(H_FF, A_F, top, bottom, np.zeros(k + m))

@@ -132,11 +132,6 @@ def solve_with_curvature(
         # A seed from an earlier frame may name a bound that is now infinite.
         seed = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     options = Settings(verbose=verbose, **settings)
-    definite = not (qp.nonconvexity or qp.singular)
-    if definite and "max_iter" not in settings:
-        # The proximal loops keep 200 for their subproblems, where a stall
-        # only means a retreat.
-        options.max_iter = default_max_iter(qp.n)
     solve_start = time.perf_counter()
     try:
         if qp.nonconvexity:
@@ -144,6 +139,10 @@ def solve_with_curvature(
         elif qp.singular:
             result, info = solve_proximal(qp, options, seed, _anchor(qp, initvals))
         else:
+            # Only here: the proximal loops keep 200 for their subproblems,
+            # where a stall only means a retreat.
+            if "max_iter" not in settings:
+                options.max_iter = default_max_iter(qp.n)
             result, info = _solve_definite(qp, options, seed), {}
     except KeyError as e:  # qpsolvers would report a KeyError as "not installed"
         raise SolverError(f"partition solver internal error: {e!r}") from e
