@@ -22,7 +22,7 @@ from libc.float cimport DBL_EPSILON
 from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
 from libc.string cimport memcpy
-from scipy.linalg.cython_blas cimport dgemv, dsyrk
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk
 from scipy.linalg.cython_lapack cimport dpotf2, dpotrf, dpotrs
 
 import numpy as np
@@ -36,6 +36,12 @@ cdef double RANK_TOL = 1e-14
 # updates at 508 x 30 than 32 columns).
 cdef enum:
     CHUNK = 128
+# Rows up to which S's updates are full matrix products, not rank-k updates
+# of its triangle: OpenBLAS's dsyrk is slow at these sizes (measured, one
+# core, 128 columns: 12.3 against 7.9 us at m = 30, 16.6 against 14.3 at
+# m = 45; at m = 71 dsyrk wins, 32.7 against 34.8, and at m = 100 by 1.6x).
+cdef enum:
+    GEMM_MAX_ROWS = 48
 # Entries per BLAS matrix-vector product. OpenBLAS splits a product of more
 # than 2304 x 4 = 9216 entries (its default threshold) over threads, which
 # wait for a busy core: measured at 5,000 x 100 with both cores busy, 80 ms
@@ -160,16 +166,20 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
 
 
 cdef void _symmetric_update(double[:, ::1] S, double* G, int k, double sign) noexcept nogil:
-    """S += sign G'G for the k gathered columns in G (C-ordered k x m), lower triangle.
+    """S += sign G'G for the k gathered columns in G (C-ordered k x m).
 
     G is LAPACK's column-major m x k, and S's C-ordered lower triangle its
-    column-major upper one.
+    column-major upper one, the triangle the Cholesky reads. Up to
+    ``GEMM_MAX_ROWS`` rows the full product is cheaper than the triangle.
     """
     cdef int m = <int>S.shape[0]
     cdef double one = 1.0
     if k == 0:
         return
-    dsyrk(b"U", b"N", &m, &k, &sign, G, &m, &one, &S[0, 0], &m)
+    if m <= GEMM_MAX_ROWS:
+        dgemm(b"N", b"T", &m, &m, &k, &sign, G, &m, G, &m, &one, &S[0, 0], &m)
+    else:
+        dsyrk(b"U", b"N", &m, &k, &sign, G, &m, &one, &S[0, 0], &m)
 
 
 cdef int _block_columns(int m) noexcept nogil:
