@@ -73,13 +73,17 @@ def solve_on_partition(
         size = max(1.0, float((absA @ np.abs(x) + np.abs(b)).max(initial=0.0)))
         if (np.abs(A[dead] @ x - b[dead]) > ROW_ROUNDING * size).any():
             return None
-        A, b = A[live], b[live]
+        A, b, absA = A[live], b[live], absA[live]
+    rows = _row_scale(absA)
+    if rows is not None:
+        A, b = (spa.diags(rows) @ A if spa.issparse(A) else rows[:, None] * A), rows * b
     blocks = partition_system(qp.diag, qp.P, qp.q, A, b, x, free)
     solved = None
     if y is not None:
         # Nearest the iterate first: where y is not unique on the partition
         # (degenerate vertex), a least-squares y can flip the signs of z.
-        start = np.concatenate([x[free], y[live] if not live.all() else y])
+        y_start = y[live] if not live.all() else y
+        start = np.concatenate([x[free], y_start if rows is None else y_start / rows])
         solved = refined_solve(*blocks, start)
     # Without an iterate, or for a diagonal P (the elimination is cheap), the
     # direct solve; after a failed refinement, its dense least squares would
@@ -95,12 +99,35 @@ def solve_on_partition(
     if solved is None:
         return None
     x[free], y_live = solved
+    if rows is not None:
+        y_live = rows * y_live
     if live.all():
         y = y_live
     else:
         y = y.copy()
         y[live] = y_live
     return x, y
+
+
+def _row_scale(absA) -> np.ndarray | None:
+    """Powers of 2 that bring each row's max-norm within a factor 2 of the largest's.
+
+    The regularisations and refinement tests of ``_kkt`` are relative to
+    max |K|: beside a row in other units (1e6 times the rest) they were
+    coarse for every other row (seen: a sparse staircase whose exact solve on
+    the right partition left residuals of 1e-4, solved to 1e-16 with its
+    rows balanced). Powers of 2 scale exactly, and the largest rows keep
+    their scale, so max |K| does not change. None when no row changes.
+    """
+    top = absA.max(axis=1)
+    top = top.toarray().ravel() if spa.issparse(top) else np.asarray(top).ravel()
+    exponent = np.frexp(top)[1]  # 0 for a zero row
+    live = top > 0.0
+    if not live.any():
+        return None
+    # At most 2^1000: a subnormal row beside large ones must not overflow.
+    shift = np.where(live, np.minimum(exponent[live].max() - exponent, 1000), 0)
+    return np.ldexp(1.0, shift) if shift.any() else None
 
 
 def candidate_partitions(

@@ -356,6 +356,27 @@ def test_narrow_staircase_solves(seed, q_scale, how):
     _assert_matches_clarabel(problem, sol)
 
 
+@pytest.mark.parametrize("scale", [2.0**20, 1e6])
+def test_narrow_staircase_with_a_row_in_other_units(scale):
+    # Row 0 in units 1e6 larger: the crossover's exact solve on the right
+    # partition, regularised relative to max |K|, left the other rows at
+    # 1e-4 (stalled, even at an exact power of 2) until its rows were
+    # balanced (``_polish._row_scale``). Clarabel fails this one; P is
+    # definite, so x is unique and must be that of the unscaled problem
+    # (checked against Clarabel in test_narrow_staircase_solves).
+    base = narrow_staircase_problem(1, 3000.0)
+    units = np.ones(base.b.size)
+    units[0] = scale
+    problem = qpsolvers.Problem(
+        base.P, base.q, A=spa.diags(units) @ base.A, b=units * base.b, lb=base.lb, ub=base.ub
+    )
+    sol, unscaled = solve(problem), solve(base)
+    assert sol.found and "crossover" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-11
+    assert np.abs(sol.x - unscaled.x).max() <= 1e-9
+    assert abs(sol.obj - unscaled.obj) <= 1e-12 * abs(unscaled.obj)
+
+
 def test_dense_narrow_staircase_solves_within_the_default_max_iter():
     # Dense: no rank exit, the dual iteration crawls all the way (503 steps).
     base = narrow_staircase_problem(1, 3000.0, m=300)
