@@ -625,9 +625,8 @@ def _lean_result(qp: BoxQP, lean: _newton.Converged) -> Result:
 
 def _result(status, dual, it, k, safeguards, certificate=None, residual=np.inf) -> Result:
     scale = dual.row_scale
-    murty = it.point.murty_pivots
-    if murty and "murty_pivot" not in safeguards:
-        safeguards.append("murty_pivot")
+    if it.point.primal_steps and "primal_active_set" not in safeguards:
+        safeguards.append("primal_active_set")
     ok = status == "optimal"
     products = None
     if ok:

@@ -6,10 +6,10 @@ would leave its box at that bound: this is the partition.
 
 * Diagonal P: x(y) is the clipped unconstrained minimiser, in closed form.
 * Dense P: a strictly convex box-constrained QP, i.e. a box linear
-  complementarity problem with a P-matrix, solved by block principal pivoting
-  with the Judice-Pires safeguard (fall back to Murty's single least-index
-  pivot when the number of infeasibilities stops decreasing), which terminates
-  finitely for P-matrices.
+  complementarity problem with a P-matrix, solved by block principal
+  pivoting; when the number of infeasibilities stops decreasing, a primal
+  active-set method finishes from the clipped point (each of its steps
+  lowers the objective, so it terminates).
 """
 
 from __future__ import annotations
@@ -24,8 +24,12 @@ from ._kkt import DiagonalSchur, cholesky, cholesky_solve
 from ._sparse_schur import SparseDiagonalSchur, sparse_gram_plan
 
 # Block pivots allowed without a decrease in the number of infeasibilities
-# before Murty's single pivot takes over (Judice and Pires use 3 to 10).
+# before the primal active-set method takes over (Judice and Pires use 3 to
+# 10 before their fallback, Murty's single least-index pivot).
 BLOCK_PIVOT_TRIES = 5
+# Steps of the primal active-set method per variable, a bound on a count
+# that is finite only in exact arithmetic.
+PRIMAL_STEPS_PER_VARIABLE = 10
 
 
 @dataclass
@@ -52,7 +56,7 @@ class BoxPoint:
 
     x: np.ndarray
     partition: Partition
-    murty_pivots: int = 0
+    primal_steps: int = 0
     #: Factor of P_FF: a LAPACK Cholesky factor (dense P) or a SparseFactor.
     chol: object | None = field(default=None, repr=False)
 
@@ -116,8 +120,10 @@ class DenseCurvature:
         x = np.where(part.lower, self.lb, np.where(part.upper, self.ub, 0.0))
         chol = None
         if free.any():
-            rhs = -(c[free] + self.P[np.ix_(free, ~free)] @ x[~free])
-            chol = cholesky(self.P[np.ix_(free, free)])
+            # Rows, then columns, by mask: np.ix_ took 22 us a call at n = 60.
+            rows = self.P[free]
+            rhs = -(c[free] + rows[:, ~free] @ x[~free])
+            chol = cholesky(rows[:, free])
             if chol is None:
                 raise ProblemError("P is numerically singular on the free variables")
             x[free] = cholesky_solve(chol, rhs)
@@ -128,27 +134,63 @@ class DenseCurvature:
             part = Partition(self.pinned.copy(), np.zeros_like(self.pinned))
         else:
             part = Partition(warm.lower | self.pinned, warm.upper & ~self.pinned)
-        best = np.inf
+        best, closest = np.inf, None
         tries = BLOCK_PIVOT_TRIES
-        murty = 0
         while True:
             point = self.on_partition(c, part)
             wrong = self._infeasible(point.x, c, part)
             count = int(wrong.sum())
             if count == 0:
-                point.murty_pivots = murty
                 return point
             if count < best:
-                best, tries = count, BLOCK_PIVOT_TRIES
+                best, closest, tries = count, point, BLOCK_PIVOT_TRIES
             elif tries > 0:
                 tries -= 1
             else:
-                # Murty's rule: switch only the infeasible variable of largest index.
-                keep = np.zeros_like(wrong)
-                keep[np.flatnonzero(wrong)[-1]] = True
-                wrong = keep
-                murty += 1
+                # Judice and Pires fall back on Murty's single pivots, finite
+                # but measured at 4,600 pivots on one box QP (n = 60, cond(P)
+                # = 1e9): a solve took a minute.
+                return self._primal(c, closest)
             part = self._pivot(point.x, part, wrong)
+
+    def _primal(self, c: np.ndarray, start: BoxPoint) -> BoxPoint:
+        """The box QP's minimiser by a primal active-set method from ``start`` clipped.
+
+        Each step goes from a point in the box towards the minimiser on the
+        free variables, up to the first bound, which joins the fixed set; at
+        a minimiser on the free variables that lies in the box, the fixed
+        variables whose multipliers have the wrong sign are freed. The
+        objective falls along every step (the target minimises it over a
+        larger set), strictly after a free, so no fixed set repeats there: the
+        method terminates in exact arithmetic, and ``PRIMAL_STEPS_PER_VARIABLE``
+        bounds it in floating point.
+        """
+        lb, ub, pinned = self.lb, self.ub, self.pinned
+        x = np.clip(start.x, lb, ub)
+        lower = start.partition.lower | pinned | (x <= lb)
+        upper = (start.partition.upper | (x >= ub)) & ~lower
+        x = np.where(lower, lb, np.where(upper, ub, x))
+        for steps in range(1, PRIMAL_STEPS_PER_VARIABLE * x.size + 1):  # noqa: B007
+            part = Partition(lower, upper)
+            point = self.on_partition(c, part)
+            d = point.x - x
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.where(d < 0.0, (lb - x) / d, np.where(d > 0.0, (ub - x) / d, np.inf))
+            t = np.where(part.free, np.maximum(t, 0.0), np.inf)
+            step = float(t.min(initial=np.inf))
+            if step < 1.0:
+                blocking = part.free & (t <= step)
+                low = blocking & (d < 0.0)
+                lower, upper = lower | low, upper | (blocking & ~low)
+                x = np.where(lower, lb, np.where(upper, ub, np.clip(x + step * d, lb, ub)))
+                continue
+            x = point.x
+            wrong = self._infeasible(x, c, part)
+            if not wrong.any():
+                break
+            lower, upper = lower & ~wrong, upper & ~wrong
+        point.primal_steps = steps
+        return point
 
     def _infeasible(self, x: np.ndarray, c: np.ndarray, part: Partition) -> np.ndarray:
         free = part.free
