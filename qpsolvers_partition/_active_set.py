@@ -85,6 +85,14 @@ RANK_DEFICIENT = "rank_deficient"
 # where the augmented Lagrangian took 7 to 55 times as long (once by failing
 # first, the dual iteration then running from the start).
 RANK_DEFICIT_MAX = 100
+# Flat Newton steps on one free set that make a stall, and the stalls (each
+# tries the polish) before the iteration gives up. Near a degenerate face it
+# can stand still for a few steps and then move on: on muscle-like problems
+# whose torques lie within 1e-6 of the edge of what the box allows, 7 of 23
+# ended stalled at their first stall; with 6 stalls, 1 of those 7 (one took
+# 287 -> 352 steps). 3 stalls left 3 of the 7, 10 stalls still 1.
+STALL_STEPS = 3
+STALLS = 6
 
 
 @dataclass
@@ -404,7 +412,7 @@ def solve_dual(
         prox = Proximal(lean.mu, lean.anchor)
         it = _reweigh(it, prox)
     previous = None
-    stalls = 0
+    stalls, stalled = 0, 0
     # The factor of the last Newton step and the free set it was built for.
     reduced, factored = None, None
     # The iterate at index k is the point after k + 1 Newton steps.
@@ -435,8 +443,14 @@ def solve_dual(
             flat = it.value <= last_value + 1e-15 * abs(it.value)
             same = flat and res >= 0.5 * last_res and np.array_equal(free, last_free)
             stalls = stalls + 1 if same else 0
-            if stalls >= 3:
-                break
+            if stalls >= STALL_STEPS:
+                stalled, stalls = stalled + 1, 0
+                if stalled >= STALLS:
+                    break
+                polished = _polish(dual, it, settings)
+                if polished is not None:
+                    safeguards.append("augmented_polish")
+                    return _result("optimal", dual, polished, k, safeguards, residual=res)
             # On an infeasible problem y grows without bound while the residual
             # does not contract: only then look for a certificate. With a
             # proximal term y grows only linearly: look every few steps too

@@ -124,3 +124,38 @@ def staircase_problem(
         lb[row0] = ub[row0] = x_feas[row0]
     q = 3.0 * rng.standard_normal(n)
     return qpsolvers.Problem(spa.diags(p, format="csc"), q, A=A, b=A @ x_feas, lb=lb, ub=ub)
+
+
+def edge_load_problem(seed: int) -> qpsolvers.Problem:
+    """Muscle-like: torques within 1e-6 of the edge of what the box [0, 1] allows.
+
+    From a robustness sweep (session 9): b = A x*, with x* a vertex of the
+    box that maximises w'Ax for a random w, moved 1e-6 of the way towards a
+    random point. Moment arms of muscles spanning 1-3 neighbouring joints
+    (some spanning random ones), maximal forces 100-5000, P = diag(1e-3..1e3),
+    q random: the feasible set is a sliver, most variables sit at a bound
+    within 1e-6 of it, and S is singular on most partitions.
+    """
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(10, 61))
+    n = int(rng.integers(5, 16)) * m
+    dense_frac = rng.choice([0.0, 0.2, 1.0])
+    A = np.zeros((m, n))
+    fmax = 10 ** rng.uniform(2.0, 3.7, n)
+    for i in range(n):
+        if rng.random() < dense_frac:
+            rows = rng.choice(m, size=rng.integers(1, max(2, m // 3) + 1), replace=False)
+        else:
+            k = rng.integers(1, 4)
+            s = rng.integers(0, max(1, m - k + 1))
+            rows = np.arange(s, min(m, s + k))
+        A[rows, i] = rng.choice([-1.0, 1.0], size=rows.size) * rng.uniform(0.005, 0.06, rows.size)
+    A *= fmax
+    p = 10 ** rng.uniform(-3, 3, n)
+    q = 10 ** rng.uniform(-2, 2) * rng.standard_normal(n)
+    vertex = (A.T @ rng.standard_normal(m) > 0).astype(float)
+    rng.choice([0.0, 1e-6, 1e-3, 1e-2, 0.1, 0.5])  # the sweep's draw of the distance
+    x_star = (1 - 1e-6) * vertex + 1e-6 * rng.uniform(0, 1, n)
+    return qpsolvers.Problem(
+        spa.diags(p, format="csc"), q, A=A, b=A @ x_star, lb=np.zeros(n), ub=np.ones(n)
+    )

@@ -27,6 +27,9 @@ def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Proble
     DAQP solves them all. Since session 7 the augmented Lagrangian is the last
     resort there (``partition_._solve_definite``) and solves 15 of the 17 to
     relative KKT residuals near 1e-16; seeds 9 and 32 still end ``max_iter``.
+    Since session 9 the dual iteration goes on after a stall whose polish
+    fails (up to ``_active_set.STALLS``): it fails 12 of 60 alone, and the
+    last resort solves 10 of those 12.
     """
     base = random_problem(seed, 40, 6, load=3.0)
     p = 10.0 ** np.random.default_rng(seed).choice([-exponent, 0.0, exponent], 40)
@@ -40,9 +43,10 @@ def test_wide_curvature_range_solves():
     assert solve(wide_curvature_problem(9)).found
 
 
-@pytest.mark.parametrize("seed", [2, 8, 36])
+@pytest.mark.parametrize("seed", [2, 36, 55])
 def test_wide_curvature_solved_by_the_last_resort(seed):
-    # The dual iteration ends max_iter (2, 36) or stalled (8) on these.
+    # The dual iteration ends max_iter on these (seed 8, stalled until it
+    # went on after its first stalls, is now solved by the iteration itself).
     problem = wide_curvature_problem(seed)
     sol = solve(problem)
     assert sol.found and "alm" in sol.extras["safeguards"]
@@ -55,10 +59,10 @@ def test_wide_curvature_solved_by_the_last_resort(seed):
         assert abs(objective - peer_objective) <= 1e-9 * max(1.0, abs(peer_objective))
 
 
-@pytest.mark.parametrize("seed, status", [(2, "max_iter"), (8, "stalled")])
+@pytest.mark.parametrize("seed, status", [(2, "max_iter"), (55, "stalled")])
 def test_a_lowered_max_iter_is_a_budget(seed, status):
     # Below its default, max_iter is the caller's budget: no last resort,
-    # whether the dual iteration runs out (seed 2) or stalls before (seed 8).
+    # whether the dual iteration runs out (seed 2) or stalls before (seed 55).
     sol = solve(wide_curvature_problem(seed), max_iter=150)
     assert not sol.found and sol.extras["status"] == status
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import qpsolvers
-from problems import PEERS, kkt_rel, solve
+from problems import PEERS, edge_load_problem, kkt_rel, qpsolvers_kkt_rel, solve
 
 from comparisons.corpora.synthetic import muscle_problem
 
@@ -56,3 +56,19 @@ def test_joint_with_every_muscle_saturated():
     reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
     assert reference.found
     assert np.abs(sol.x - reference.x).max() <= 1e-8
+
+
+@pytest.mark.parametrize("seed", [16, 50, 93])
+def test_torques_at_the_edge_of_capacity(seed):
+    # Torques within 1e-6 of the edge of what the box allows: the dual
+    # iteration stands still for a few steps at a time (singular S on most
+    # partitions) and ended stalled at its first stall; it now goes on.
+    problem = edge_load_problem(seed)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
+    # Clarabel stops short of its tolerances here; PIQP solves them.
+    if "piqp" in qpsolvers.available_solvers:
+        peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+        assert peer.found
+        peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x  # PIQP leaves obj None
+        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
