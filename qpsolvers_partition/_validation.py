@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as spa
-from qpsolvers import ProblemError
+from qpsolvers import ParamError, ProblemError
 from scipy.linalg import lapack
 
 from ._inequalities import Inequalities, lift_curvature, lift_matrix
@@ -86,7 +86,14 @@ class BoxQP:
         return self.b.shape[0]
 
 
+def _refuse_complex(v, name: str) -> None:
+    # numpy would drop the imaginary part with only a ComplexWarning.
+    if np.iscomplexobj(v.data if spa.issparse(v) else v):
+        raise ValueError(f"{name} must be real, got complex entries")
+
+
 def _as_vector(v, name: str, n: int | None) -> np.ndarray:
+    _refuse_complex(v, name)
     try:
         # Contiguous, as the compiled kernel wants its vectors (no copy if already).
         v = np.ascontiguousarray(v, dtype=float)
@@ -102,6 +109,7 @@ def _as_vector(v, name: str, n: int | None) -> np.ndarray:
 
 
 def _as_matrix(M, name: str, shape: tuple, check_finite: bool = True) -> Matrix:
+    _refuse_complex(M, name)
     if spa.issparse(M):
         M = spa.csr_matrix(M, dtype=float)
         values = M.data
@@ -298,6 +306,7 @@ def normalize(
     q = _as_vector(q, "q", None)
     n = q.shape[0]
     if curvature is None and _only_main_diagonal(P, n):
+        _refuse_complex(P, "P")
         # The usual sparse diagonal, scipy.sparse.diags(p): no conversion.
         curvature = _diagonal_curvature(np.ascontiguousarray(P.diagonal(), dtype=float))
     else:
@@ -317,6 +326,28 @@ def normalize(
     given = (lb is not None, ub is not None)
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)
     return qp if G is None else _lift(qp, G, h)
+
+
+def check_settings(settings: dict) -> None:
+    """Raise ParamError for a setting of the wrong type or range, naming it.
+
+    ``max_iter`` an integer of at least 1, ``tol`` a finite number above 0,
+    ``eps_abs`` a finite number of at least 0 (NaN and infinity passed
+    silently before: a NaN ``tol`` ended stalled, an infinite ``eps_abs``
+    accepted any x).
+    """
+    for name, low, strict in (("max_iter", 1, False), ("tol", 0.0, True), ("eps_abs", 0.0, False)):
+        if name not in settings:
+            continue
+        value = settings[name]
+        integral = name == "max_iter"
+        kinds = (int, np.integer) if integral else (int, float, np.integer, np.floating)
+        if isinstance(value, bool) or not isinstance(value, kinds):
+            kind = "an integer" if integral else "a real number"
+            raise ParamError(f"{name} must be {kind}, got {value!r}")
+        if not (math.isfinite(value) and (value > low if strict else value >= low)):
+            bound = f"{'' if integral else 'finite and '}{'>' if strict else '>='} {low}"
+            raise ParamError(f"{name} must be {bound}, got {value!r}")
 
 
 def _check_vectors(q, A, b, lb, ub) -> None:

@@ -26,7 +26,7 @@ from ._box import Partition
 from ._inequalities import lift_point, row_multipliers
 from ._proximal import solve_proximal
 from ._residuals import kkt_point
-from ._validation import BoxQP, normalize
+from ._validation import BoxQP, check_settings, normalize
 from ._weakly_convex import solve_weakly_convex
 
 # The default iteration budget grows with the number of variables: on
@@ -123,6 +123,7 @@ def solve_with_curvature(
             f"unknown setting(s) {sorted(unknown)} for the partition solver; "
             f"known settings: {sorted(SETTINGS) + ['active_set']}"
         )
+    check_settings(settings)
     qp = normalize(*problem.unpack(), curvature=curvature)
     if curvature is None and qp.ineq is None:
         curvature = (qp.diag, qp.P, qp.singular, qp.nonconvexity)
@@ -256,6 +257,8 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
         return None
     ineq = qp.ineq
     n = qp.n if ineq is None else ineq.n
+    if np.iscomplexobj(initvals):
+        raise ValueError("initvals must be real, got complex entries")
     x0 = np.asarray(initvals, dtype=float).ravel()
     if x0.shape != (n,) or not np.isfinite(x0).all():
         raise ValueError(f"initvals must be a finite vector of length {n}")
@@ -287,9 +290,9 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     if not solution.found:
         return solution
     x, y = result.x, result.y
-    fixed = result.partition.lower | result.partition.upper
+    lower_active = result.partition.lower
+    fixed = lower_active | result.partition.upper
     z_box, kkt = kkt_point(qp, x, y, fixed, result.products)
-    lower_active = fixed & (z_box <= 0.0)
     rows: list = []
     z = np.empty(0)
     ineq = qp.ineq

@@ -11,6 +11,7 @@ object is validated again; do not modify P in place between frames).
 
 from __future__ import annotations
 
+import numpy as np
 import qpsolvers
 
 from ._box import Partition
@@ -25,7 +26,8 @@ class PartitionSolver:
     warm_start :
         Seed each solve with the active set of the previous solution found.
     settings :
-        Solver settings, as for :func:`partition_solve_problem`.
+        Solver settings, as for :func:`partition_solve_problem`; an
+        ``active_set`` among them seeds the first solve.
 
     Examples
     --------
@@ -36,8 +38,8 @@ class PartitionSolver:
 
     def __init__(self, warm_start: bool = True, **settings):
         self.warm_start = warm_start
+        self.active_set: qpsolvers.ActiveSet | None = settings.pop("active_set", None)
         self.settings = settings
-        self.active_set: qpsolvers.ActiveSet | None = None
         self._shape: tuple | None = None
         self._P = None
         self._curvature: tuple | None = None
@@ -49,9 +51,10 @@ class PartitionSolver:
 
     def solve(self, problem: qpsolvers.Problem) -> qpsolvers.Solution:
         """Solve one problem, warm-started from the previous one when shapes match."""
-        shape = (problem.q.shape[0], 0 if problem.A is None else problem.A.shape[0])
+        shape = tuple(0 if M is None else M.shape[0] for M in (problem.P, problem.A, problem.G))
         if shape != self._shape:
-            self.reset()
+            if self._shape is not None:  # not the first solve: keep a given active_set
+                self.reset()
             self._shape = shape
         if problem.P is not self._P or problem.G is not None:
             self._P, self._curvature = problem.P, None
@@ -64,7 +67,7 @@ class PartitionSolver:
             False,
             self._curvature,
             fixed,
-            active_set=self.active_set if warm else None,
+            active_set=_within(self.active_set, problem) if warm else None,
             **self.settings,
         )
         if solution.found:
@@ -75,3 +78,24 @@ class PartitionSolver:
             z = solution.z_box
             self._fixed = (self.active_set, Partition(z < 0.0, z > 0.0) if z.size else None)
         return solution
+
+
+def _within(active_set: qpsolvers.ActiveSet, problem: qpsolvers.Problem) -> qpsolvers.ActiveSet:
+    """The active set without the bounds that this frame does not have (absent or infinite).
+
+    A bound of the last frame may be gone from this one; as a seed the set is
+    a guess, not the caller's statement, so such bounds are dropped rather
+    than refused.
+    """
+
+    def finite(indices, bound):
+        if bound is None:
+            return []
+        bound = np.asarray(bound, dtype=float).ravel()
+        return [i for i in indices if np.isfinite(bound[i])]
+
+    return qpsolvers.ActiveSet(
+        G_indices=active_set.G_indices,
+        lb_indices=finite(active_set.lb_indices, problem.lb),
+        ub_indices=finite(active_set.ub_indices, problem.ub),
+    )

@@ -68,3 +68,28 @@ def test_a_seeded_bound_that_became_infinite_is_not_used():
     warm, cold = solver.solve(second), qpsolvers.solve_problem(second, solver="partition")
     assert warm.found and cold.found
     np.testing.assert_allclose(warm.x, cold.x, atol=1e-12, rtol=0)
+
+
+def test_fewer_inequality_rows_start_cold():
+    # The shape includes G's rows: the last frame's row indices may not exist.
+    solver, P, q = PartitionSolver(), np.eye(4), -10.0 * np.ones(4)
+    assert solver.solve(qpsolvers.Problem(P, q, G=np.eye(3, 4), h=np.zeros(3))).found
+    sol = solver.solve(qpsolvers.Problem(P, q, G=np.eye(1, 4), h=np.zeros(1)))
+    assert sol.found and np.allclose(sol.x, [0.0, 10.0, 10.0, 10.0])
+
+
+def test_with_inequalities_a_bound_that_became_infinite_is_not_used():
+    solver, P, q = PartitionSolver(), np.eye(4), -10.0 * np.ones(4)
+    G, h = np.ones((1, 4)), np.array([10.0])
+    assert solver.solve(qpsolvers.Problem(P, q, G=G, h=h, ub=np.ones(4))).found
+    assert solver.active_set.ub_indices  # every variable at its upper bound
+    sol = solver.solve(qpsolvers.Problem(P, q, G=G, h=h))
+    assert sol.found and np.allclose(sol.x, 2.5)
+
+
+def test_an_active_set_setting_seeds_the_first_solve():
+    problem = motion(1, n_muscles=120, n_joints=12)[0]
+    cold = qpsolvers.solve_problem(problem, solver="partition")
+    solver = PartitionSolver(active_set=cold.extras["active_set"])
+    seeded = solver.solve(problem)
+    assert seeded.found and seeded.extras["iterations"] == 0

@@ -104,3 +104,16 @@ def test_sparse_inputs_match_dense():
         a, b = solve(problem), solve(sparse)
         assert a.found and b.found
         np.testing.assert_allclose(a.x, b.x, atol=1e-12, rtol=0)
+
+
+def test_a_variable_at_its_upper_bound_with_zero_multiplier_is_listed_there():
+    # The unconstrained minimiser sits exactly at ub: z = -0.0 there, which
+    # the sign test z <= 0 had listed as an active *lower* bound (there is
+    # no lb), so the active set could not be passed back.
+    P = np.array([[2.0, 0.5], [0.5, 1.0]])
+    problem = qpsolvers.Problem(P, -P @ np.ones(2), ub=np.ones(2))
+    sol = solve(problem, initvals=np.ones(2))
+    assert sol.found and sol.extras["active_set"].ub_indices == [0, 1]
+    assert sol.extras["active_set"].lb_indices == []
+    again = solve(problem, active_set=sol.extras["active_set"])
+    assert again.found and np.allclose(again.x, 1.0)

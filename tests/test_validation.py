@@ -134,6 +134,50 @@ def test_unknown_setting():
         solve(qpsolvers.Problem(**base()), max_iterations=5)
 
 
+@pytest.mark.parametrize(
+    "setting, value",
+    [
+        ("max_iter", -1),
+        ("max_iter", 0),
+        ("max_iter", None),
+        ("max_iter", "10"),
+        ("max_iter", 3.5),
+        ("max_iter", True),
+        ("tol", "1e-9"),
+        ("tol", None),
+        ("tol", float("nan")),
+        ("tol", -1.0),
+        ("tol", 0.0),
+        ("eps_abs", float("inf")),
+        ("eps_abs", -1e-9),
+    ],
+)
+def test_bad_setting_values(setting, value):
+    # Before session 9 these failed deep inside (UnboundLocalError,
+    # TypeError) or passed silently (a NaN tol, an infinite eps_abs).
+    with pytest.raises(ParamError, match=f"^{setting} must be"):
+        solve(qpsolvers.Problem(**base()), **{setting: value})
+
+
+def test_integer_settings_of_numpy_types_are_accepted():
+    problem = qpsolvers.Problem(**base())
+    sol = solve(problem, max_iter=np.int64(50), tol=np.float32(1e-9), eps_abs=0)
+    assert sol.found
+
+
+@pytest.mark.parametrize("name", ["P", "q", "A", "b", "lb", "ub"])
+def test_complex_data_is_refused(name):
+    # numpy would drop the imaginary part with a ComplexWarning only.
+    value = base()[name] * (1.0 + 1.0j)
+    with pytest.raises(ValueError, match=f"^{name} must be real"):
+        run(**{name: value})
+
+
+def test_complex_initvals_are_refused():
+    with pytest.raises(ValueError, match="^initvals must be real"):
+        solve(qpsolvers.Problem(**base()), initvals=np.zeros(N) + 1j)
+
+
 def test_bad_initvals_and_active_set():
     problem = qpsolvers.Problem(**base())
     with pytest.raises(ValueError, match="initvals"):
