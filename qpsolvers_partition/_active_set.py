@@ -437,7 +437,7 @@ def solve_dual(
             return _result("optimal", dual, it, k, safeguards, residual=res)
         size = float(np.abs(it.y).max())
         if previous is not None:
-            last_free, last_res, last_value, last_size = previous
+            last_free, last_res, last_value, last_size, last_y = previous
             # Rounding floor: a Newton step inside one piece of d that neither
             # increases d nor reduces the residual can only be rounding error.
             flat = it.value <= last_value + 1e-15 * abs(it.value)
@@ -457,10 +457,10 @@ def solve_dual(
             # (measured: an infeasible 10 x 9 problem went 200 steps without).
             growing = size > 2.0 * last_size or k % CERTIFICATE_EVERY == 0
             if res >= 0.5 * last_res and growing:
-                cert = _certificate(dual, it)
+                cert = _certificate(dual, it, it.y - last_y)
                 if cert is not None:
                     return _result("primal_infeasible", dual, it, k, safeguards, certificate=cert)
-        previous = (free, res, it.value, size)
+        previous = (free, res, it.value, size, it.y)
         if k == settings.max_iter:
             break
         S = dual.curv.schur(it.point)
@@ -610,13 +610,18 @@ def _reweigh(it: _Iterate, prox: Proximal | None) -> _Iterate:
     )
 
 
-def _certificate(dual: DualProblem, it: _Iterate) -> np.ndarray | None:
+def _certificate(dual: DualProblem, it: _Iterate, *steps: np.ndarray) -> np.ndarray | None:
     """A Farkas certificate among the candidates, if any.
 
     Along a recession direction w of d the iterates grow like t w and the
-    gradient tends to the residual of a vertex of the box: both are candidates.
+    gradient tends to the residual of a vertex of the box: both are
+    candidates. So is the last step (``steps``): y keeps the part of its
+    first steps that lies in the range of A, while the steps of proximal
+    iterations along a recession direction of a singular S are that
+    direction to rounding (A x = b with two copies of a row 1e-3 apart and
+    no bounds: y needed more than 200 steps to pass the test, a step 3).
     """
-    for w in (it.y, it.g):
+    for w in (it.y, it.g, *steps):
         if dual.certificate_margin(w) > CERTIFICATE_MARGIN:
             return w
     return None

@@ -102,6 +102,20 @@ def test_infeasible_problems_are_reported(seed, n, m, inconsistent):
     assert lowest > w @ b  # no x in the box has w'Ax = w'b
 
 
+@pytest.mark.parametrize("gap", [1e-3, 1e-6])
+def test_inconsistent_copies_of_a_row_without_bounds_are_reported(gap):
+    # No box: the certificate is a null vector of A' with w'b < 0, along
+    # which y grows geometrically; y itself keeps its first steps' part in
+    # A's range and passed the test only after 200 steps at gap 1e-3. The
+    # last step is that null vector to rounding.
+    A = np.array([[1.0, 2.0], [1.0, 2.0]])
+    b = np.array([1.0, 1.0 + gap])
+    sol = solve(qpsolvers.Problem(np.eye(2), np.ones(2), A=A, b=b))
+    assert sol.extras["status"] == "primal_infeasible" and sol.extras["iterations"] < 10
+    w = sol.extras["certificate"]
+    assert np.abs(A.T @ w).max() <= 1e-12 * np.abs(w).max() and w @ b < 0
+
+
 @pytest.mark.parametrize("peer", PEER_NAMES)
 def test_peers_also_reject_an_infeasible_problem(peer):
     problem, _, _ = infeasible_problem(0, 20, 4, inconsistent=False)
