@@ -61,14 +61,11 @@ class PartitionSolver:
         warm = self.warm_start and self.active_set is not None
         # The last fixed set as masks, unless active_set was set from outside.
         fixed = self._fixed[1] if warm and self._fixed[0] is self.active_set else None
+        # The masks, used without G, are checked against this frame's bounds there.
+        by_set = warm and (fixed is None or problem.G is not None)
+        seed = _within(self.active_set, problem) if by_set else None
         solution, self._curvature = solve_with_curvature(
-            problem,
-            None,
-            False,
-            self._curvature,
-            fixed,
-            active_set=_within(self.active_set, problem) if warm else None,
-            **self.settings,
+            problem, None, False, self._curvature, fixed, active_set=seed, **self.settings
         )
         if solution.found:
             self.active_set = solution.extras["active_set"]
@@ -91,8 +88,8 @@ def _within(active_set: qpsolvers.ActiveSet, problem: qpsolvers.Problem) -> qpso
     def finite(indices, bound):
         if bound is None:
             return []
-        bound = np.asarray(bound, dtype=float).ravel()
-        return [i for i in indices if np.isfinite(bound[i])]
+        indices = np.asarray(list(indices), dtype=int)
+        return indices[np.isfinite(np.asarray(bound, dtype=float).ravel()[indices])].tolist()
 
     return qpsolvers.ActiveSet(
         G_indices=active_set.G_indices,

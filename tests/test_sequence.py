@@ -93,3 +93,21 @@ def test_an_active_set_setting_seeds_the_first_solve():
     solver = PartitionSolver(active_set=cold.extras["active_set"])
     seeded = solver.solve(problem)
     assert seeded.found and seeded.extras["iterations"] == 0
+
+
+def test_a_repeated_frame_with_inequalities_is_warm():
+    rng = np.random.default_rng(0)
+    n = 30
+    problem = qpsolvers.Problem(
+        np.eye(n),
+        -np.ones(n) + 0.01 * rng.standard_normal(n),
+        G=rng.standard_normal((10, n)),
+        h=np.ones(10),
+        lb=-np.ones(n),
+        ub=np.ones(n),
+    )
+    solver = PartitionSolver()
+    cold, warm = solver.solve(problem), solver.solve(problem)
+    assert cold.found and cold.extras["proximal_iterations"] > 0
+    assert warm.found and warm.extras["proximal_iterations"] == 0
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-10, rtol=0)
