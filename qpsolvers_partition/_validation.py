@@ -87,8 +87,13 @@ class BoxQP:
 
 
 def _refuse_complex(v, name: str) -> None:
-    # numpy would drop the imaginary part with only a ComplexWarning.
-    if np.iscomplexobj(v.data if spa.issparse(v) else v):
+    # numpy would drop the imaginary part with only a ComplexWarning. An
+    # array's dtype first: the general test takes 1.5 us, 7 times a frame.
+    if isinstance(v, np.ndarray):
+        complex_entries = v.dtype.kind == "c"
+    else:
+        complex_entries = np.iscomplexobj(v.data if spa.issparse(v) else v)
+    if complex_entries:
         raise ValueError(f"{name} must be real, got complex entries")
 
 
