@@ -10,7 +10,8 @@ numpy loop would stop; ``tests/test_lean.py`` checks that both give the same
 answers. The Cholesky factorisation and the products are scipy's LAPACK and BLAS (no
 new library): measured at 508 x 30, BLAS's matrix-vector products take a
 third of the time of plain compiled loops and its symmetric rank-k update
-half, on a quiet machine and with both cores busy alike.
+half (its matrix product less still, up to 48 rows), on a quiet machine and
+with both cores busy alike.
 
 The kernel works on the row-scaled A, column-major (m, n), so that a column
 a_j is contiguous. The Schur complement S = A_F diag(1/p_F) A_F' is kept in
