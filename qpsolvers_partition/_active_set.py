@@ -227,6 +227,24 @@ class DualProblem:
         return certificate_margin(self.A, self.absA, self.b, self.qp.lb, self.qp.ub, w)
 
 
+# Entries of a candidate certificate below this fraction of its largest are
+# rounding: set to 0 before the test.
+CERTIFICATE_NOISE = 1e-13
+
+
+def without_noise(w: np.ndarray) -> np.ndarray:
+    """w with its entries below CERTIFICATE_NOISE of the largest set to 0.
+
+    On a row whose slack has a bound on one side only, a multiplier of
+    -1e-25 against 1 elsewhere picks the infinite bound and makes the
+    margin -inf: contradictory rows G x <= h went to ``max_iter`` (5,035
+    proximal dual steps on 2 variables) with the right certificate in hand
+    but for such entries. The test then holds for the returned w exactly.
+    """
+    size = float(np.max(np.abs(w), initial=0.0))
+    return np.where(np.abs(w) <= CERTIFICATE_NOISE * size, 0.0, w)
+
+
 def certificate_margin(A, absA, b: np.ndarray, lb: np.ndarray, ub: np.ndarray, w) -> float:
     """min over lb <= x <= ub of w'Ax - w'b, relative to its terms (Farkas: > 0, infeasible)."""
     v = A.T @ w
@@ -622,6 +640,7 @@ def _certificate(dual: DualProblem, it: _Iterate, *steps: np.ndarray) -> np.ndar
     no bounds: y needed more than 200 steps to pass the test, a step 3).
     """
     for w in (it.y, it.g, *steps):
+        w = without_noise(w)
         if dual.certificate_margin(w) > CERTIFICATE_MARGIN:
             return w
     return None

@@ -46,7 +46,14 @@ import dataclasses
 import numpy as np
 import scipy.sparse as spa
 
-from ._active_set import CERTIFICATE_MARGIN, Result, Settings, certificate_margin, solve_dual
+from ._active_set import (
+    CERTIFICATE_MARGIN,
+    Result,
+    Settings,
+    certificate_margin,
+    solve_dual,
+    without_noise,
+)
 from ._alm import solve_alm
 from ._box import Partition
 from ._polish import candidate_partitions, polish
@@ -390,7 +397,7 @@ def _farkas(qp: BoxQP, w: np.ndarray) -> np.ndarray | None:
     size = float(np.max(np.abs(w), initial=0.0))
     if not np.isfinite(size) or size == 0.0:
         return None
-    w = w / size
+    w = without_noise(w / size)
     absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
     margin = certificate_margin(qp.A, absA, qp.b, qp.lb, qp.ub, w)
     return w if margin > CERTIFICATE_MARGIN else None

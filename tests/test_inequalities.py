@@ -110,6 +110,20 @@ def test_infeasible_inequalities():
     assert sol.extras["status"] == "primal_infeasible"
 
 
+def test_contradictory_rows_among_others_are_certified():
+    # x0 <= 1 and x0 >= 2 among two other rows (the review's example): the
+    # certificate (0, 0, 1, 1) was in hand from the first proximal steps,
+    # but its rows 0 and 1 carried multipliers of 1e-25, which on a slack
+    # bounded on one side make the margin -inf: max_iter after 5,035 dual
+    # steps. Entries at rounding level of the largest are zeros now.
+    G = np.array([[-2.0, -1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
+    h = np.array([-2.0, 0.0, 1.0, -2.0])
+    sol = solve(qpsolvers.Problem(np.eye(2), np.zeros(2), G=G, h=h))
+    assert sol.extras["status"] == "primal_infeasible" and sol.extras["iterations"] < 50
+    w = sol.extras["certificate"]  # rows of the slack form G x + s = h, s >= 0
+    assert np.all(w >= 0.0) and np.abs(G.T @ w).max() <= 1e-12 * np.abs(w).max() and w @ h < 0
+
+
 def test_shapes_without_other_constraints():
     problem = qpsolvers.Problem(np.eye(3), -np.ones(3), G=np.ones((1, 3)), h=np.ones(1))
     sol = solve(problem)
