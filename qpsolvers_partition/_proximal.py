@@ -125,7 +125,7 @@ def solve_proximal(
         seeded = _polish_seed(qp, anchor, seed, settings)
         if seeded is not None:
             return seeded, {"proximal_iterations": 0, "rho": 0.0}
-    if qp.diag is None or _little_slack(qp):
+    if alm_first(qp):
         found = solve_alm(qp, settings, anchor)
         if found is not None:
             return found, {"proximal_iterations": 0, "rho": 0.0}
@@ -217,6 +217,14 @@ def solve_proximal(
 # Lagrangian 8.4 s. With more slack the proximal loop is faster (AUG2D,
 # AUG2DQP, AUG3D*, DTOC3: 1.1-3x) and AUG2D's answer is more accurate.
 LITTLE_SLACK = 0.05
+
+
+def alm_first(qp: BoxQP) -> bool:
+    """Whether the augmented Lagrangian runs before the proximal loop.
+
+    It does for a non-diagonal P, and for a diagonal one with little slack.
+    """
+    return qp.diag is None or _little_slack(qp)
 
 
 def _little_slack(qp: BoxQP) -> bool:

@@ -24,7 +24,7 @@ from ._active_set import RANK_DEFICIENT, Result, Settings, solve_dual
 from ._alm import solve_alm
 from ._box import Partition
 from ._inequalities import lift_point, row_multipliers
-from ._proximal import solve_proximal
+from ._proximal import alm_first, solve_proximal
 from ._residuals import kkt_point
 from ._validation import BoxQP, check_settings, normalize
 from ._weakly_convex import solve_weakly_convex
@@ -138,7 +138,7 @@ def solve_with_curvature(
         if qp.nonconvexity:
             result, info = solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
         elif qp.singular:
-            result, info = solve_proximal(qp, options, seed, _anchor(qp, initvals))
+            result, info = _solve_semidefinite(qp, options, seed, _anchor(qp, initvals))
         else:
             # Only here: the proximal loops keep 200 for their subproblems,
             # where a stall only means a retreat.
@@ -214,6 +214,25 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     if found is not None:
         return _after(result, found)
     return solve_dual(qp, options, seed, cross_over=True) if rank_lost else result
+
+
+def _solve_semidefinite(qp: BoxQP, options: Settings, seed, anchor) -> tuple[Result, dict]:
+    """The proximal loop, and the augmented Lagrangian as its last resort.
+
+    Where the augmented Lagrangian did not run first (a diagonal P with
+    slack), it runs after a proximal loop that ends ``stalled`` or
+    ``max_iter``, unless ``max_iter`` is a budget (below 200), as for a
+    definite P: sparse banded problems with three dense rows and a third of
+    P zero (n = 1418-1871, a robustness sweep) stalled in the proximal
+    loop after 19-28 outer steps (1.3-2.2 s); the augmented Lagrangian
+    solves them exactly in 0.5-0.6 s.
+    """
+    result, info = solve_proximal(qp, options, seed, anchor)
+    last_resort = result.status in ("stalled", "max_iter") and not alm_first(qp)
+    if not last_resort or options.max_iter < MIN_DEFAULT_ITER:
+        return result, info
+    found = solve_alm(qp, options, np.zeros(qp.n))
+    return (result, info) if found is None else (_after(result, found), info)
 
 
 def _after(tried: Result, found: Result) -> Result:

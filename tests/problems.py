@@ -159,3 +159,41 @@ def edge_load_problem(seed: int) -> qpsolvers.Problem:
     return qpsolvers.Problem(
         spa.diags(p, format="csc"), q, A=A, b=A @ x_star, lb=np.zeros(n), ub=np.ones(n)
     )
+
+
+def banded_dense_rows_problem(seed: int) -> qpsolvers.Problem:
+    """Sparse banded rows, three of them dense, and a diagonal P with a third zero.
+
+    From a robustness sweep (session 9; its generator, with the same draws):
+    n = 500-3000, m = 0.1n-0.6n rows each on random variables within a band
+    of 3-20 around a centre, three rows on n/4 random variables, a box [0, 1]
+    or [-1, 2] and 30% of P's diagonal zero (the rest 1e-2 to 1e2).
+    """
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(500, 3001))
+    rng.choice(3), rng.choice(4)  # the sweep's draws of the structure
+    m = int(n * rng.uniform(0.1, 0.6))
+    band = int(rng.integers(3, 20))
+    centres = np.sort(rng.integers(0, n, m))
+    rows, cols = [], []
+    for i, c in enumerate(centres):
+        near = np.arange(max(0, c - band), min(n, c + band + 1))
+        keep = near[rng.random(near.size) < 0.5]
+        keep = keep if keep.size else np.array([c])
+        rows += [i] * keep.size
+        cols += list(keep)
+    for i in rng.choice(m, size=min(3, m), replace=False):
+        dense = rng.choice(n, size=n // 4, replace=False)
+        rows += [i] * dense.size
+        cols += list(dense)
+    A = spa.csr_matrix((rng.standard_normal(len(rows)), (rows, cols)), shape=(m, n))
+    A.sum_duplicates()
+    lb = np.zeros(n) if rng.random() < 0.5 else -np.ones(n)
+    ub = np.ones(n) if rng.random() < 0.5 else 2 * np.ones(n)
+    x_feas = lb + (ub - lb) * rng.uniform(0, 1, n)
+    p = 10 ** rng.uniform(-2, 2, n)
+    p[rng.random(n) < 0.3] = 0.0
+    q = 3 * rng.standard_normal(n)
+    return qpsolvers.Problem(
+        spa.diags(p, format="csc"), q, A=A.tocsc(), b=A @ x_feas, lb=lb, ub=ub
+    )

@@ -5,7 +5,7 @@ import pytest
 import qpsolvers
 from hypothesis import given
 from hypothesis import strategies as st
-from problems import kkt_rel, qpsolvers_kkt_rel, solve
+from problems import PEERS, banded_dense_rows_problem, kkt_rel, qpsolvers_kkt_rel, solve
 
 PEER = "clarabel" if "clarabel" in qpsolvers.available_solvers else None
 PEER_SETTINGS = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
@@ -168,3 +168,22 @@ def test_a_negative_diagonal_entry_is_a_clear_error():
     P = np.diag([1.0, -1.3e-7, 1.0])
     with pytest.raises(ValueError, match="not positive semidefinite"):
         solve(qpsolvers.Problem(P, np.zeros(3)))
+
+
+def test_a_stalled_proximal_loop_gets_the_augmented_lagrangian():
+    # Sparse banded rows, three dense, a third of P zero (n = 1871, m = 816,
+    # from a robustness sweep): the proximal loop stalls after 19 outer
+    # steps; the augmented Lagrangian, its last resort since session 9,
+    # solves it exactly.
+    problem = banded_dense_rows_problem(31)
+    sol = solve(problem)
+    assert sol.found and "alm" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-11
+    peer = qpsolvers.solve_problem(problem, solver="clarabel", **PEERS["clarabel"])
+    assert peer.found
+    assert abs(sol.obj - peer.obj) <= 1e-8 * max(1.0, abs(peer.obj))
+
+
+def test_a_budget_keeps_the_proximal_loop_alone():
+    sol = solve(banded_dense_rows_problem(31), max_iter=150)
+    assert "alm" not in sol.extras["safeguards"]
