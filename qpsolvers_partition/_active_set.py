@@ -90,7 +90,8 @@ RANK_DEFICIT_MAX = 100
 # can stand still for a few steps and then move on: on muscle-like problems
 # whose torques lie within 1e-6 of the edge of what the box allows, 7 of 23
 # ended stalled at their first stall; with 6 stalls, 1 of those 7 (one took
-# 287 -> 352 steps). 3 stalls left 3 of the 7, 10 stalls still 1.
+# 287 -> 352 steps). 3 stalls left 3 of the 7, 10 stalls still 1. The
+# definite path only (``solve_dual``'s ``cross_over``).
 STALL_STEPS = 3
 STALLS = 6
 
@@ -368,9 +369,12 @@ def solve_dual(
     while more than n - m variables are fixed; the proximal steps that
     follow free a few variables each.
 
-    With ``cross_over``, a stalled iteration whose polish fails tries the
-    crossover of ``_crossover`` from its final partition (the definite path;
-    inside proximal subproblems a stall only means a retreat).
+    With ``cross_over`` (the definite path), a stall whose polish fails
+    does not end the iteration until the ``STALLS``-th, and the last tries
+    the crossover of ``_crossover`` from its final partition. Inside
+    proximal subproblems a stall only means a retreat: the first is final
+    (going on there took a failing semidefinite problem from 353 dual steps
+    to 5,932, 0.5 -> 8-11 s).
     """
     lean = None
     if _newton.compiled(qp) and not settings.verbose:
@@ -431,6 +435,7 @@ def solve_dual(
         it = _reweigh(it, prox)
     previous = None
     stalls, stalled = 0, 0
+    allowed_stalls = STALLS if cross_over else 1
     # The factor of the last Newton step and the free set it was built for.
     reduced, factored = None, None
     # The iterate at index k is the point after k + 1 Newton steps.
@@ -463,7 +468,7 @@ def solve_dual(
             stalls = stalls + 1 if same else 0
             if stalls >= STALL_STEPS:
                 stalled, stalls = stalled + 1, 0
-                if stalled >= STALLS:
+                if stalled >= allowed_stalls:
                     break
                 polished = _polish(dual, it, settings)
                 if polished is not None:

@@ -189,6 +189,12 @@ class DenseCurvature:
             if not wrong.any():
                 break
             lower, upper = lower & ~wrong, upper & ~wrong
+        else:
+            # Out of steps (rounding cycles): the last point, which is in the
+            # box, on its own fixed set; not the minimiser, and the outer
+            # iteration's tests see that.
+            point = self.on_partition(c, Partition(lower, upper))
+            point.x = x
         point.primal_steps = steps
         return point
 

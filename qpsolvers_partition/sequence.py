@@ -61,9 +61,11 @@ class PartitionSolver:
         warm = self.warm_start and self.active_set is not None
         # The last fixed set as masks, unless active_set was set from outside.
         fixed = self._fixed[1] if warm and self._fixed[0] is self.active_set else None
-        # The masks, used without G, are checked against this frame's bounds there.
+        # The masks, used without G, are checked against this frame's bounds
+        # there. A set given from outside is the caller's: validated as such.
         by_set = warm and (fixed is None or problem.G is not None)
-        seed = _within(self.active_set, problem) if by_set else None
+        own = self._fixed[0] is self.active_set
+        seed = (_within(self.active_set, problem) if own else self.active_set) if by_set else None
         solution, self._curvature = solve_with_curvature(
             problem, None, False, self._curvature, fixed, active_set=seed, **self.settings
         )

@@ -111,3 +111,14 @@ def test_a_repeated_frame_with_inequalities_is_warm():
     assert cold.found and cold.extras["proximal_iterations"] > 0
     assert warm.found and warm.extras["proximal_iterations"] == 0
     np.testing.assert_allclose(warm.x, cold.x, atol=1e-10, rtol=0)
+
+
+def test_an_active_set_setting_is_validated_as_in_solve_problem():
+    problem = qpsolvers.Problem(np.eye(4), -np.ones(4), lb=np.zeros(4), ub=np.ones(4))
+    with pytest.raises(ValueError, match="active_set.lb_indices"):
+        PartitionSolver(active_set=qpsolvers.ActiveSet(lb_indices=[10])).solve(problem)
+    with pytest.raises(qpsolvers.ParamError, match="qpsolvers.ActiveSet"):
+        PartitionSolver(active_set=[0]).solve(problem)
+    unbounded = qpsolvers.Problem(np.eye(4), -np.ones(4))
+    with pytest.raises(ValueError, match="infinite"):
+        PartitionSolver(active_set=qpsolvers.ActiveSet(lb_indices=[0])).solve(unbounded)
