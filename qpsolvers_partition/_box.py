@@ -44,6 +44,33 @@ class Partition:
         return ~(self.lower | self.upper)
 
 
+def blocked_step(
+    x: np.ndarray, target: np.ndarray, part: Partition, lb: np.ndarray, ub: np.ndarray
+) -> tuple[float, np.ndarray, Partition]:
+    """From x (in the box) towards ``target``, the free variables moving, to the first bound.
+
+    Returns ``(step, point, partition)``: the fraction of the way to
+    ``target`` (infinite when no bound blocks, x and the partition then
+    unchanged), the point there, and the partition with the variables that
+    reach a bound first fixed at it. Fixing every variable that ends outside
+    the box instead overshoots on a face of solutions: where the system on
+    the partition is singular, its solution is only the one nearest x, and
+    most of those variables belong inside.
+    """
+    d = target - x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d < 0.0, (lb - x) / d, np.where(d > 0.0, (ub - x) / d, np.inf))
+    t = np.where(part.free, np.maximum(t, 0.0), np.inf)
+    step = float(t.min(initial=np.inf))
+    if not np.isfinite(step):
+        return step, x, part
+    blocking = part.free & (t <= step)
+    low = blocking & (d < 0.0)
+    lower, upper = part.lower | low, part.upper | (blocking & ~low)
+    point = np.where(lower, lb, np.where(upper, ub, np.clip(x + step * d, lb, ub)))
+    return step, point, Partition(lower, upper)
+
+
 def clip_partition(u: np.ndarray, lb: np.ndarray, ub: np.ndarray, pinned: np.ndarray) -> Partition:
     """The fixed set of clip(u, lb, ub); variables with lb = ub (``pinned``) count as lower."""
     lower = (u < lb) | pinned
@@ -173,16 +200,9 @@ class DenseCurvature:
         for steps in range(1, PRIMAL_STEPS_PER_VARIABLE * x.size + 1):  # noqa: B007
             part = Partition(lower, upper)
             point = self.on_partition(c, part)
-            d = point.x - x
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = np.where(d < 0.0, (lb - x) / d, np.where(d > 0.0, (ub - x) / d, np.inf))
-            t = np.where(part.free, np.maximum(t, 0.0), np.inf)
-            step = float(t.min(initial=np.inf))
+            step, moved, blocked = blocked_step(x, point.x, part, lb, ub)
             if step < 1.0:
-                blocking = part.free & (t <= step)
-                low = blocking & (d < 0.0)
-                lower, upper = lower | low, upper | (blocking & ~low)
-                x = np.where(lower, lb, np.where(upper, ub, np.clip(x + step * d, lb, ub)))
+                x, lower, upper = moved, blocked.lower, blocked.upper
                 continue
             x = point.x
             wrong = self._infeasible(x, c, part)

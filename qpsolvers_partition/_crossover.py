@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as spa
 
-from ._box import Partition
+from ._box import Partition, blocked_step
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
 from ._residuals import kkt_point, partition_residual, wrong_sign
@@ -55,7 +55,8 @@ def crossover(
         if solved is not None:
             inside = clip_to_box(solved[0], qp.lb, qp.ub)
             if inside is None:
-                x, part = _blocked_step(qp, x, solved[0], part)
+                # Nothing blocking (an infinite step) leaves the partition to repeat.
+                _, x, part = blocked_step(x, solved[0], part, qp.lb, qp.ub)
                 continue
             x, y = inside, solved[1]
             res = partition_residual(qp, x, y, part)
@@ -105,24 +106,3 @@ def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None
     mask = np.zeros(qp.n, dtype=bool)
     mask[int(np.argmin(weakness))] = True
     return mask
-
-
-def _blocked_step(qp: BoxQP, x: np.ndarray, target: np.ndarray, part: Partition) -> tuple:
-    """From x (in the box) towards ``target`` until the first bound: (point, partition).
-
-    The variables that reach a bound first are fixed there. Fixing every
-    variable that ends outside the box instead overshoots on a face of
-    solutions: where the system on the partition is singular, its solution
-    is only the one nearest x, and most of those variables belong inside.
-    """
-    d = target - x
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(d < 0.0, (qp.lb - x) / d, np.where(d > 0.0, (qp.ub - x) / d, np.inf))
-    t = np.where(part.free, np.maximum(t, 0.0), np.inf)
-    step = float(t.min(initial=np.inf))
-    if not np.isfinite(step):  # nothing blocks: the caller sees the partition repeat
-        return x, part
-    blocking = part.free & (t <= step)
-    x = np.clip(x + step * d, qp.lb, qp.ub)
-    low = blocking & (d < 0.0)
-    return x, Partition(part.lower | low, part.upper | (blocking & ~low))
