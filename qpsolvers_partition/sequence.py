@@ -59,15 +59,17 @@ class PartitionSolver:
         if problem.P is not self._P or problem.G is not None:
             self._P, self._curvature = problem.P, None
         warm = self.warm_start and self.active_set is not None
-        # The last fixed set as masks, unless active_set was set from outside.
-        fixed = self._fixed[1] if warm and self._fixed[0] is self.active_set else None
-        # The masks, used without G, are checked against this frame's bounds
-        # there. A set given from outside is the caller's: validated as such.
-        by_set = warm and (fixed is None or problem.G is not None)
-        own = self._fixed[0] is self.active_set
-        seed = (_within(self.active_set, problem) if own else self.active_set) if by_set else None
+        # The last fixed set as masks, unless active_set was set from outside
+        # (the caller's: validated as such).
+        own = warm and self._fixed[0] is self.active_set
+        fixed = self._fixed[1] if own else None
+        active_set = self.active_set if warm else None
+        if own and problem.G is not None:
+            # With G the set, not the masks, seeds the solve; the masks' bounds
+            # are checked against this frame's in solve_with_curvature.
+            active_set = _within(active_set, problem)
         solution, self._curvature = solve_with_curvature(
-            problem, None, False, self._curvature, fixed, active_set=seed, **self.settings
+            problem, None, False, self._curvature, fixed, active_set=active_set, **self.settings
         )
         if solution.found:
             self.active_set = solution.extras["active_set"]
