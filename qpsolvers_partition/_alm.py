@@ -50,7 +50,7 @@ import numpy as np
 import scipy.sparse as spa
 
 from ._active_set import Result, Settings
-from ._alm_system import NewtonSystem
+from ._alm_system import NewtonSystem, outer_indices
 from ._box import Partition
 from ._crossover import crossover
 from ._polish import POLISH_BELOW, candidate_partitions, polish
@@ -343,9 +343,9 @@ def _equilibrated(P, A):
     P.sum_duplicates()
     A.sum_duplicates()
     rows_of_A = spa.csr_matrix(A)
-    p_rows, p_cols, p_abs = P.indices, _columns_of(P), np.abs(P.data)
-    a_rows, a_cols, a_abs = A.indices, _columns_of(A), np.abs(A.data)
-    r_rows, r_cols, r_abs = _columns_of(rows_of_A), rows_of_A.indices, np.abs(rows_of_A.data)
+    p_rows, p_cols, p_abs = P.indices, outer_indices(P), np.abs(P.data)
+    a_rows, a_cols, a_abs = A.indices, outer_indices(A), np.abs(A.data)
+    r_rows, r_cols, r_abs = outer_indices(rows_of_A), rows_of_A.indices, np.abs(rows_of_A.data)
     for _ in range(RUIZ_STEPS):
         cols = np.maximum(
             _segment_max((D[p_rows] * p_abs) * D[p_cols], P.indptr),
@@ -357,11 +357,6 @@ def _equilibrated(P, A):
     Ps = spa.csc_matrix(spa.diags(D) @ P @ spa.diags(D))
     As = spa.csc_matrix(spa.diags(E) @ A @ spa.diags(D))
     return Ps, As, D, E
-
-
-def _columns_of(M) -> np.ndarray:
-    """The outer index of each stored entry of a CSC (column) or CSR (row) matrix."""
-    return np.repeat(np.arange(M.indptr.size - 1), np.diff(M.indptr))
 
 
 def _segment_max(values: np.ndarray, indptr: np.ndarray) -> np.ndarray:

@@ -57,7 +57,7 @@ class NewtonSystem:
         # P + I: P's diagonal is >= 0 (semidefinite), so no entry cancels.
         pattern = spa.bmat([[P + spa.eye(n), A.T], [A, -spa.eye(m)]], format="csc")
         pattern.sort_indices()
-        rows, columns = pattern.indices, np.repeat(np.arange(n + m), np.diff(pattern.indptr))
+        rows, columns = pattern.indices, outer_indices(pattern)
         self.diagonal = np.flatnonzero(rows == columns)
         self.base = pattern.data.copy()
         self.base[self.diagonal] = np.concatenate([P.diagonal(), np.zeros(m)])
@@ -185,3 +185,8 @@ class NewtonSystem:
         reordered.sort_indices()
         self.source = reordered.data.astype(np.int64) - 1
         self.order, self.reordered = order, reordered
+
+
+def outer_indices(M) -> np.ndarray:
+    """The outer index of each stored entry of a CSC (column) or CSR (row) matrix."""
+    return np.repeat(np.arange(M.indptr.size - 1), np.diff(M.indptr))

@@ -86,7 +86,7 @@ class BoxQP:
         return self.b.shape[0]
 
 
-def _refuse_complex(v, name: str) -> None:
+def refuse_complex(v, name: str) -> None:
     # numpy would drop the imaginary part with only a ComplexWarning. An
     # array's dtype first: the general test takes 1.5 us, 7 times a frame.
     if isinstance(v, np.ndarray):
@@ -98,7 +98,7 @@ def _refuse_complex(v, name: str) -> None:
 
 
 def _as_vector(v, name: str, n: int | None) -> np.ndarray:
-    _refuse_complex(v, name)
+    refuse_complex(v, name)
     try:
         # Contiguous, as the compiled kernel wants its vectors (no copy if already).
         v = np.ascontiguousarray(v, dtype=float)
@@ -114,7 +114,7 @@ def _as_vector(v, name: str, n: int | None) -> np.ndarray:
 
 
 def _as_matrix(M, name: str, shape: tuple, check_finite: bool = True) -> Matrix:
-    _refuse_complex(M, name)
+    refuse_complex(M, name)
     if spa.issparse(M):
         M = spa.csr_matrix(M, dtype=float)
         values = M.data
@@ -311,7 +311,7 @@ def normalize(
     q = _as_vector(q, "q", None)
     n = q.shape[0]
     if curvature is None and _only_main_diagonal(P, n):
-        _refuse_complex(P, "P")
+        refuse_complex(P, "P")
         # The usual sparse diagonal, scipy.sparse.diags(p): no conversion.
         curvature = _diagonal_curvature(np.ascontiguousarray(P.diagonal(), dtype=float))
     else:

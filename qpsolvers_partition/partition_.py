@@ -26,7 +26,7 @@ from ._box import Partition
 from ._inequalities import lift_point, row_multipliers
 from ._proximal import alm_first, solve_proximal
 from ._residuals import kkt_point
-from ._validation import BoxQP, check_settings, normalize
+from ._validation import BoxQP, check_settings, normalize, refuse_complex
 from ._weakly_convex import solve_weakly_convex
 
 # The default iteration budget grows with the number of variables: on
@@ -203,10 +203,7 @@ def _solve_definite(qp: BoxQP, options: Settings, seed) -> Result:
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True)
     rank_lost = result.status == RANK_DEFICIENT
-    # Below the smallest default, as before the default grew with n.
-    budget = options.max_iter < MIN_DEFAULT_ITER
-    failed = result.status in ("stalled", "max_iter") and not budget
-    if not (rank_lost or failed):
+    if not (rank_lost or _needs_last_resort(result, options)):
         return result
     # From 0: a rank exit is a cold start (no initvals), and a failed
     # iteration's last point is no better a start.
@@ -228,11 +225,20 @@ def _solve_semidefinite(qp: BoxQP, options: Settings, seed, anchor) -> tuple[Res
     solves them exactly in 0.5-0.6 s.
     """
     result, info = solve_proximal(qp, options, seed, anchor)
-    last_resort = result.status in ("stalled", "max_iter") and not alm_first(qp)
-    if not last_resort or options.max_iter < MIN_DEFAULT_ITER:
+    if alm_first(qp) or not _needs_last_resort(result, options):
         return result, info
     found = solve_alm(qp, options, np.zeros(qp.n))
     return (result, info) if found is None else (_after(result, found), info)
+
+
+def _needs_last_resort(result: Result, options: Settings) -> bool:
+    """Whether a failed iteration gets the augmented Lagrangian after it.
+
+    Not when ``max_iter`` is below the smallest default, 200 (as before the
+    default grew with n): that is the caller's budget (real-time frames).
+    """
+    failed = result.status in ("stalled", "max_iter")
+    return failed and options.max_iter >= MIN_DEFAULT_ITER
 
 
 def _after(tried: Result, found: Result) -> Result:
@@ -276,8 +282,7 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
         return None
     ineq = qp.ineq
     n = qp.n if ineq is None else ineq.n
-    if np.iscomplexobj(initvals):
-        raise ValueError("initvals must be real, got complex entries")
+    refuse_complex(initvals, "initvals")
     x0 = np.asarray(initvals, dtype=float).ravel()
     if x0.shape != (n,) or not np.isfinite(x0).all():
         raise ValueError(f"initvals must be a finite vector of length {n}")
