@@ -33,6 +33,8 @@ STOPS = ("converged or max_steps", "nearly linear", "line search without increas
          "rounding on one piece", "infeasible", "not an ascent direction")
 # Must match _kkt.RANK_TOL (the other constants are passed in by _newton).
 cdef double RANK_TOL = 1e-14
+# All bits of a double but its sign.
+cdef uint64_t MAGNITUDE = 0x7FFFFFFFFFFFFFFF
 # Columns per symmetric rank-k update of S (measured: 10% faster Schur
 # updates at 508 x 30 than 32 columns).
 cdef enum:
@@ -81,25 +83,43 @@ cdef double _max_abs(const double* v, Py_ssize_t n) noexcept nogil:
 def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
     """Whether a square C-ordered array has a nonzero or NaN entry off its diagonal.
 
-    One pass over the entries, a row at a time, stopping after the first row
-    with such an entry: the O(n^2) test that tells a diagonal P given as a
-    dense array. The bits of each entry, sign bit aside (-0.0 is zero), are
-    OR-ed together: branch-free, so the compiler vectorises the scan.
+    The O(n^2) test that tells a diagonal P given as a dense array. In the
+    flat array the off-diagonal entries are n - 1 runs of n, between
+    consecutive diagonal entries; the bits of each run are OR-ed together
+    (sign bit aside: -0.0 is zero), branch-free with four partial results,
+    stopping after the first run with such an entry. A single OR chain
+    (the earlier scan) ran at about an entry per cycle, below the speed of
+    memory: 80 against 60 us at 508 x 508, 48 against 29 at 416 x 416
+    (measured, one core).
     """
-    cdef Py_ssize_t n = P.shape[0], i, j
+    cdef Py_ssize_t n = P.shape[0], i
     cdef uint64_t acc = 0
-    cdef uint64_t magnitude = 0x7FFFFFFFFFFFFFFF
-    cdef const uint64_t* row
+    cdef const uint64_t* flat
+    if n < 2:
+        return False
+    flat = <const uint64_t*> &P[0, 0]
     with nogil:
-        for i in range(n):
-            row = <const uint64_t*> &P[i, 0]
-            for j in range(i):
-                acc |= row[j] & magnitude
-            for j in range(i + 1, n):
-                acc |= row[j] & magnitude
+        for i in range(n - 1):
+            acc |= _bits_of_run(flat + i * (n + 1) + 1, n)
             if acc:
                 break
     return acc != 0
+
+
+cdef uint64_t _bits_of_run(const uint64_t* v, Py_ssize_t k) noexcept nogil:
+    """The OR of the bits of k entries, sign bits cleared."""
+    cdef uint64_t a0 = 0, a1 = 0, a2 = 0, a3 = 0
+    cdef Py_ssize_t j = 0
+    while j + 3 < k:
+        a0 |= v[j]
+        a1 |= v[j + 1]
+        a2 |= v[j + 2]
+        a3 |= v[j + 3]
+        j += 4
+    while j < k:
+        a0 |= v[j]
+        j += 1
+    return (a0 | a1 | a2 | a3) & MAGNITUDE
 
 
 def extremes(const double[::1] v):
@@ -365,6 +385,46 @@ cdef double _evaluate(const double[::1, :] As, const double[::1] q,
     return value
 
 
+cdef double _value_on_line(const double[::1] c0, const double[::1] w, const double[::1] p,
+                          const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
+                          const double[::1] b, const double[::1] y, const double[::1] step,
+                          double t, double db, double[::1] y_new, double* slope) noexcept nogil:
+    """d(y + t step) and its slope step'(A x - b) in O(n + m), from c0 = q + A'y, w = A' step.
+
+    Along the line c = c0 + t w, so x(t) is a clip of -c / p and
+    step'A x = w'x: no product with A. The same value as :func:`_evaluate`
+    up to rounding; that one gives the accepted point.
+    """
+    cdef Py_ssize_t m = y.shape[0], n = c0.shape[0], i, j
+    cdef double value = 0.0, s = 0.0, cj, xj
+    for i in range(m):
+        y_new[i] = y[i] + t * step[i]
+        value -= y_new[i] * b[i]
+    for j in range(n):
+        cj = c0[j] + t * w[j]
+        xj = -cj * inv_p[j]
+        if xj < lb[j]:
+            xj = lb[j]
+        if xj > ub[j]:
+            xj = ub[j]
+        value += (0.5 * p[j] * xj + cj) * xj
+        s += w[j] * xj
+    slope[0] = s - db
+    return value
+
+
+cdef double _penalty_slope(const double[::1] step, const double[::1] y_new,
+                           const double[::1] anchor, double mu) noexcept nogil:
+    """mu step'(y_new - anchor): the proximal term's share of the slope."""
+    cdef Py_ssize_t i
+    cdef double s = 0.0
+    if mu == 0.0:
+        return 0.0
+    for i in range(step.shape[0]):
+        s += step[i] * (y_new[i] - anchor[i])
+    return mu * s
+
+
 cdef bint _converged(const double[::1, :] As, const double[::1] x, const double[::1] g,
                      double xmax, double tol, const double[::1] row_sum,
                      const double[::1] abs_b, const double[::1] floor, double[::1] abs_ax,
@@ -517,7 +577,7 @@ def newton_loop(
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
-    work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m)
+    work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m + 2 * n)
     flags_arr = np.empty(3 * n, dtype=np.uint8)
     cdef double[::1] work = work_arr
     cdef unsigned char[::1] flags = flags_arr
@@ -533,6 +593,11 @@ def newton_loop(
     cdef const double[::1] row_sum = rows[1], b = rows[2], abs_b = rows[3]
     cdef double[:, ::1] S = <double[:m, :m]> &work[o]
     cdef double[:, ::1] L = <double[:m, :m]> &work[o + m * m]
+    # Where a step starts, c = q + A'y, and A' step: the line search's trial
+    # points cost O(n) each, not two products with A.
+    cdef double[::1] c0 = work[o + 2 * m * m:o + 2 * m * m + n]
+    cdef double[::1] w = work[o + 2 * m * m + n:o + 2 * m * m + 2 * n]
+    cdef double db, obj0
     cdef unsigned char[::1] free = flags[0:n], new_free = flags[n:2 * n], none = flags[2 * n:3 * n]
     with nogil:
         for i in range(m):
@@ -542,6 +607,7 @@ def newton_loop(
             floor[i] = eps_abs * rows[0, i] + 2.2250738585072014e-308
             for j in range(m):
                 S[i, j] = 0.0
+        memcpy(&c[0], &q[0], n * sizeof(double))
         for j in range(n):
             inv_p[j] = 1.0 / p[j]
             none[j] = 0
@@ -571,6 +637,7 @@ def newton_loop(
             # asc: ascent where the step starts; s0 = d'asc there.
             s0 = _dot(step, asc)
             unit = True
+            memcpy(&c0[0], &c[0], n * sizeof(double))
             new_value = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, 1.0, y_new, c, u, x,
                                   g, &xmax)
             if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
@@ -594,36 +661,43 @@ def newton_loop(
                     # Illinois on the slope, as _active_set._line_search does.
                     searched = True
                     unit = False
+                    for j in range(n):
+                        w[j] = 0.0
+                    _times_transpose(As, step, w)
+                    db = _dot(step, b)
+                    # Trial values compare with the start's value computed
+                    # the same way, not with obj: no rounding-level ties.
+                    obj0 = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 0.0, db,
+                                          y_new, &sc) - _penalty(y_new, anchor, mu)
                     tb, sb = 1.0, s1
                     ta, sa = 0.0, s0
+                    t = 1.0
                     for e in range(max_brackets):
                         t = tb / extension
-                        v = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u,
-                                      x, g, &xmax) - _penalty(y_new, anchor, mu)
-                        sc = _slope(step, g, y_new, anchor, mu)
+                        v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db, y_new,
+                                           &sc) - _penalty(y_new, anchor, mu)
+                        sc -= _penalty_slope(step, y_new, anchor, mu)
                         if sc >= 0.0:
                             ta, sa = t, sc
                             if sc <= linear * s0:
                                 ok = True
-                                new_obj = v
                             break
                         tb, sb = t, sc
                     if not ok:
-                        best_t, best_v = ta, (obj if ta == 0.0 else v)
+                        best_t, best_v = ta, (obj0 if ta == 0.0 else v)
                         side = 0
                         for e in range(max_evals):
                             t = tb - sb * (tb - ta) / (sb - sa)
                             if not ta < t < tb:
                                 t = 0.5 * (ta + tb)
-                            v = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new,
-                                          c, u, x, g, &xmax) - _penalty(y_new, anchor, mu)
-                            sc = _slope(step, g, y_new, anchor, mu)
+                            v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db,
+                                               y_new, &sc) - _penalty(y_new, anchor, mu)
+                            sc -= _penalty_slope(step, y_new, anchor, mu)
                             if v > best_v:
                                 best_t, best_v = t, v
                             if fabs(sc) <= 1e-3 * s0:
-                                if v >= obj:
+                                if v >= obj0:
                                     ok = True
-                                    new_obj = v
                                 break
                             if sc > 0.0:
                                 ta, sa = t, sc
@@ -637,11 +711,14 @@ def newton_loop(
                                 side = -1
                             if tb - ta <= 1e-15 * tb:
                                 break
-                        if not ok and best_t > 0.0 and best_v > obj:
+                        if not ok and best_t > 0.0 and best_v > obj0:
                             ok = True
-                            new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, best_t,
-                                                y_new, c, u, x, g, &xmax)
-                            new_obj -= _penalty(y_new, anchor, mu)
+                            t = best_t
+                    if ok:
+                        # The accepted point in full: x, g and the value from A itself.
+                        new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c,
+                                            u, x, g, &xmax)
+                        new_obj -= _penalty(y_new, anchor, mu)
                     if ok and _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax,
                                          &residual):
                         converged = True

@@ -71,6 +71,18 @@ def test_kernel_takes_the_same_steps_on_muscle_problems(monkeypatch):
         np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_kernel_line_search_takes_the_same_steps(seed, monkeypatch):
+    # The kernel's trial points on the line are O(n) each (from q + A'y and
+    # A' step); the globalised iteration's line search evaluates A itself.
+    problem = as_problem(muscle_problem(seed, "near_limit"))
+    compiled, reference = _solve_both(problem, monkeypatch)
+    assert compiled.status == reference.status == "optimal"
+    assert "line_search" in compiled.safeguards
+    assert compiled.iterations == reference.iterations
+    np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-12)
+
+
 def test_kernel_products_in_many_column_blocks(monkeypatch):
     # 2,000 x 40 entries: the products with A run in ten blocks of columns.
     problem = as_problem(muscle_problem(1, "heavy", 2000, 40))
@@ -95,6 +107,19 @@ def test_offdiagonal_scan_matches_numpy(n):
     Q = P.copy()
     Q[0, 1] = -0.0  # a zero
     assert not lean.offdiagonal_nonzero(Q)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 9])
+def test_offdiagonal_scan_sees_every_position(n):
+    # The scan reads the flat array in runs between diagonal entries, four
+    # entries at a time: every off-diagonal position, tails included.
+    P = np.diag(np.arange(1.0, n + 1.0))
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                Q = P.copy()
+                Q[i, j] = 5e-324  # the smallest subnormal
+                assert lean.offdiagonal_nonzero(Q), (i, j)
 
 
 def test_offdiagonal_scan_and_fallback_agree_on_views(monkeypatch):
