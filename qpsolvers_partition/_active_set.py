@@ -42,7 +42,7 @@ import numpy as np
 import scipy.sparse as spa
 
 from . import _newton
-from ._box import BoxPoint, DenseCurvature, DiagonalCurvature, Partition, clip_partition
+from ._box import BoxPoint, DenseCurvature, DiagonalCurvature, Partition
 from ._crossover import crossover
 from ._kkt import (
     clip_to_box,
@@ -659,7 +659,7 @@ def _lean_result(qp: BoxQP, lean: _newton.Converged) -> Result:
         x=lean.x,
         y=lean.y * scale,
         iterations=lean.steps - 1,
-        partition=clip_partition(lean.u, qp.lb, qp.ub, qp.lb == qp.ub),
+        partition=lean.partition,
         safeguards=lean.safeguards,
         residual=lean.residual,
         products=(lean.g / scale, lean.abs_Ax / scale, lean.ATy),

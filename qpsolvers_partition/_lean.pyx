@@ -558,8 +558,9 @@ def newton_loop(
     tolerance of the caller's rows. A must have rows (m > 0: LAPACK's
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
-    Returns ``(converged, steps, y, x, u, g, abs_Ax, ATy, residual,
-    searched, singular, mu, anchor, stop)``; when not converged only ``steps``,
+    Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
+    searched, singular, mu, anchor, stop)``, ``lower`` and ``upper`` the
+    partition of x as uint8 masks; when not converged only ``steps``,
     ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
     the proximal term in force there: mu = 0 when none). ``searched``,
     ``singular``: whether a line search ran, whether S was singular at some
@@ -814,13 +815,17 @@ def newton_loop(
         if converged:
             memcpy(&y[0], &y_new[0], m * sizeof(double))
             steps = k
+            # The partition of x = clip(u): its fixed sets, pinned ones
+            # (lb = ub) lower, in the flags the loop no longer needs.
             for j in range(n):
                 c[j] -= q[j]
+                new_free[j] = (u[j] < lb[j]) | (lb[j] == ub[j])
+                none[j] = (u[j] > ub[j]) & (new_free[j] == 0)
     o = 5 * n
     # Views of the work arrays: they are not reused after this call.
     return (converged, steps, work_arr[o:o + m], work_arr[0:n],
-            work_arr[n:2 * n], work_arr[o + 2 * m:o + 3 * m], work_arr[o + 6 * m:o + 7 * m],
-            work_arr[2 * n:3 * n], residual, searched, singular,
+            flags_arr[n:2 * n], flags_arr[2 * n:3 * n], work_arr[o + 2 * m:o + 3 * m],
+            work_arr[o + 6 * m:o + 7 * m], work_arr[2 * n:3 * n], residual, searched, singular,
             mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop])
 
 

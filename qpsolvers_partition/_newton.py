@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._box import Partition, clip_partition
 from ._kkt import DRIFT_RATIO, REBUILD_EVERY, factor_reduced
 
 try:
@@ -80,8 +81,8 @@ class Converged:
 
     y: np.ndarray
     x: np.ndarray
-    #: The unconstrained minimiser -c / p, whose clip is x (it gives the partition).
-    u: np.ndarray
+    #: The fixed sets of x = clip(-c / p); variables with lb = ub count as lower.
+    partition: Partition
     g: np.ndarray
     abs_Ax: np.ndarray
     ATy: np.ndarray
@@ -118,7 +119,8 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         steps,
         y,
         x,
-        u,
+        lower,
+        upper,
         g,
         abs_Ax,
         ATy,
@@ -153,7 +155,8 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     )
     safeguards = ["line_search"] * searched + ["singular_schur"] * singular
     if converged:
-        return Converged(y, x, u, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
+        partition = Partition(lower.view(bool), upper.view(bool))
+        return Converged(y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
     return Handoff(y, steps, safeguards, mu, anchor, stop)
 
 
@@ -191,7 +194,10 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
             row_tol = tol * (abs_Ax + abs_b) + floor
             if (abs_g <= row_tol).all():
                 residual = float((abs_g / row_tol).max())
-                return Converged(y_new, x, u, g, abs_Ax, c - q, residual, k, dual.row_scale, [])
+                partition = clip_partition(u, lb, ub, curv.pinned)
+                return Converged(
+                    y_new, x, partition, g, abs_Ax, c - q, residual, k, dual.row_scale, []
+                )
         new_value = 0.5 * float(x @ (p * x)) + float(c @ x) - float(y_new @ b)
         s0 = float(step @ g0)
         s1 = float(step @ g)

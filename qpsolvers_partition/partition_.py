@@ -336,11 +336,11 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     solution.y = y if problem.A is not None else np.empty(0)
     solution.z = z
     solution.z_box = z_box if (qp.has_lb or qp.has_ub) else np.empty(0)
-    solution.obj = kkt["objective"]
+    solution.obj = kkt.pop("objective")
     extras["active_set"] = ActiveSet(
         G_indices=rows,
         lb_indices=np.flatnonzero(lower_active).tolist(),
         ub_indices=np.flatnonzero(fixed ^ lower_active).tolist(),
     )
-    extras["kkt"] = {k: v for k, v in kkt.items() if k != "objective"}
+    extras["kkt"] = kkt
     return solution
