@@ -83,6 +83,22 @@ def test_kernel_line_search_takes_the_same_steps(seed, monkeypatch):
     np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_kernel_reports_the_partition_of_the_numpy_loop(seed):
+    # The kernel returns the converged point's fixed sets itself; pinned
+    # variables (lb = ub) count as lower, infinite bounds never fix.
+    problem = random_problem(seed, 30, 6, load=10.0, fixed=3, infinite=0.3)
+    compiled = solve(problem)
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        monkeypatch.setattr(_newton, "_lean", None)
+        reference = solve(problem)
+    assert compiled.found and reference.found
+    assert compiled.extras["active_set"] == reference.extras["active_set"]
+    pinned = np.flatnonzero(problem.lb == problem.ub)
+    assert set(pinned) <= set(compiled.extras["active_set"].lb_indices)
+    assert compiled.extras["active_set"].ub_indices  # load 10 puts some at ub
+
+
 def test_kernel_products_in_many_column_blocks(monkeypatch):
     # 2,000 x 40 entries: the products with A run in ten blocks of columns.
     problem = as_problem(muscle_problem(1, "heavy", 2000, 40))
