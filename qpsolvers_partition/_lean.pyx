@@ -95,6 +95,9 @@ def offdiagonal_nonzero(const double[:, ::1] P) -> bool:
     cdef Py_ssize_t n = P.shape[0], i
     cdef uint64_t acc = 0
     cdef const uint64_t* flat
+    if P.shape[1] != n:
+        # The runs would read past the buffer (callers check the shape first).
+        raise ValueError(f"P must be square, got shape {tuple(P.shape)[:2]}")
     if n < 2:
         return False
     flat = <const uint64_t*> &P[0, 0]

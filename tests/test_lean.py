@@ -138,6 +138,11 @@ def test_offdiagonal_scan_sees_every_position(n):
                 assert lean.offdiagonal_nonzero(Q), (i, j)
 
 
+def test_offdiagonal_scan_refuses_a_non_square_array():
+    with pytest.raises(ValueError, match="square"):
+        lean.offdiagonal_nonzero(np.zeros((3, 2)))
+
+
 def test_offdiagonal_scan_and_fallback_agree_on_views(monkeypatch):
     P = np.diag(np.arange(1.0, 7.0))[::1, ::1].T  # a Fortran-ordered view
     assert not _validation._offdiagonal_nonzero(P)
