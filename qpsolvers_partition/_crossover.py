@@ -75,6 +75,10 @@ def crossover(
             # augmented Lagrangian, multipliers 1e-5 of their terms). Only a
             # few times: on an inconsistent A x = b no partition has a
             # solution, and each free would cost an exact solve.
+            if weakest == 0:
+                repaired = _one_free_repair(qp, x, part, y, z_box, tol)
+                if repaired is not None:
+                    return repaired
             weakest += 1
             wrong = _weakest_bound(qp, part, x, y, z_box) if weakest <= WEAKEST_FREES else None
             if wrong is None:
@@ -106,3 +110,60 @@ def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None
     mask = np.zeros(qp.n, dtype=bool)
     mask[int(np.argmin(weakness))] = True
     return mask
+
+
+# Fixed variables, the weakest first, each freed alone by _one_free_repair;
+# and of those whose direct solve lands in the box, how many are solved
+# again with iterative refinement when the direct solve misses ``tol``.
+REPAIR_CANDIDATES = 40
+REPAIR_REFINED = 3
+
+
+def _one_free_repair(qp: BoxQP, x, part: Partition, y, z_box, tol: float) -> tuple | None:
+    """The exact KKT point of the partition with one fixed variable freed, if one meets ``tol``.
+
+    A partition with one free variable too few for the rows has no
+    solution, and freeing the weakest bound (the smallest |z| against its
+    terms) is a guess. Muscle problems whose torques lie within 1e-6 of
+    what the box allows stalled there: the dual iteration's last partition
+    was one bound from exact (44 free variables for 45 rows), and the right
+    one to free was the 20th weakest. So the ``REPAIR_CANDIDATES`` weakest
+    are each tried by a direct solve (the refined one costs 6-11 ms there,
+    dozens of refinement steps), checked on the original problem.
+    """
+    movable = ~part.free & (qp.lb < qp.ub)
+    if not movable.any():
+        return None
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
+    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
+    weakness = np.where(movable, np.abs(z_box) / terms, np.inf)
+    inside_box = []
+    for j in np.argsort(weakness)[: min(REPAIR_CANDIDATES, int(movable.sum()))]:
+        lower, upper = part.lower.copy(), part.upper.copy()
+        lower[j] = upper[j] = False
+        candidate = Partition(lower, upper)
+        found = _exact_inside(qp, x, candidate, None)
+        if found is not None and found[3] <= tol:
+            return found
+        if found is not None:
+            inside_box.append((found[3], int(j), candidate))
+    # The direct solve of the right partition can miss tol on an
+    # ill-conditioned system (9e-10 where the refined one gave 1e-15): the
+    # candidates nearest tol get the refined solve.
+    for _, _, candidate in sorted(inside_box, key=lambda c: c[:2])[:REPAIR_REFINED]:
+        found = _exact_inside(qp, x, candidate, y)
+        if found is not None and found[3] <= tol:
+            return found
+    return None
+
+
+def _exact_inside(qp: BoxQP, x, part: Partition, y) -> tuple | None:
+    """(x, y, partition, residual) of the solve on the partition, if in the box and on the rows."""
+    point = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
+    solved = solve_on_partition(qp, point, part, y)
+    if solved is None or not _rows_met(qp, solved[0]):
+        return None
+    inside = clip_to_box(solved[0], qp.lb, qp.ub)
+    if inside is None:
+        return None
+    return inside, solved[1], part, partition_residual(qp, inside, solved[1], part)

@@ -216,6 +216,8 @@ def test_crossover_on_inconsistent_rows_stops_after_a_few_solves(monkeypatch):
     # A duplicated row whose b is off by 1e-6: no partition has a solution,
     # so every sign looks right; the weakest bound is freed only a few times
     # (without the cap a review measured 24-41 exact solves per crossover).
+    # The one-free repair adds direct solves (no refinement, y not given),
+    # once per crossover and at most REPAIR_CANDIDATES of them.
     from qpsolvers_partition import _crossover
     from qpsolvers_partition._validation import normalize
 
@@ -227,13 +229,14 @@ def test_crossover_on_inconsistent_rows_stops_after_a_few_solves(monkeypatch):
     original = _crossover.solve_on_partition
 
     def counting(*args):
-        solves.append(1)
+        solves.append(args[3] is not None)
         return original(*args)
 
     monkeypatch.setattr(_crossover, "solve_on_partition", counting)
     y = np.concatenate([exact.y, [0.0]])
     assert _crossover.crossover(qp, exact.x, start, y, 1e-12) is None
-    assert len(solves) <= 5
+    assert sum(solves) <= 5  # refined solves
+    assert len(solves) - sum(solves) <= _crossover.REPAIR_CANDIDATES
 
 
 def _cont050() -> qpsolvers.Problem:

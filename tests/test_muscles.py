@@ -72,3 +72,20 @@ def test_torques_at_the_edge_of_capacity(seed):
         assert peer.found
         peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x  # PIQP leaves obj None
         assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+
+
+@pytest.mark.parametrize("seed", [31, 104, 110])
+def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
+    # The dual iteration stalls one bound from the exact partition (44 free
+    # variables for 45 rows at seed 104, so no solution on it); the
+    # crossover frees each of the weakest bounds alone and keeps the exact
+    # solve that meets tol (the right one was the 20th weakest).
+    problem = edge_load_problem(seed)
+    sol = solve(problem)
+    assert sol.found and "crossover" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-11
+    if "piqp" in qpsolvers.available_solvers:
+        peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+        assert peer.found
+        peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
