@@ -50,8 +50,10 @@ def crossover(
         seen.add(key)
         x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
         solved = solve_on_partition(qp, x, part, y)
+        least_squares = x
         if solved is not None and not _rows_met(qp, solved[0]):
-            solved = None  # more rows than free variables: a least-squares point only
+            # More rows than free variables: a least-squares point only.
+            least_squares, solved = solved[0], None
         if solved is not None:
             inside = clip_to_box(solved[0], qp.lb, qp.ub)
             if inside is None:
@@ -76,7 +78,7 @@ def crossover(
             # few times: on an inconsistent A x = b no partition has a
             # solution, and each free would cost an exact solve.
             if weakest == 0:
-                repaired = _one_free_repair(qp, x, part, y, z_box, tol)
+                repaired = _one_free_repair(qp, x, part, y, z_box, least_squares, tol)
                 if repaired is not None:
                     return repaired
             weakest += 1
@@ -101,69 +103,101 @@ def _rows_met(qp: BoxQP, x: np.ndarray) -> bool:
 
 def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None:
     """A mask of the one movable fixed variable whose |z| is smallest against its terms."""
-    movable = ~part.free & (qp.lb < qp.ub)
-    if not movable.any():
+    weakness = _weakness(qp, part, x, y, z_box)
+    if not np.isfinite(weakness).any():
         return None
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
-    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
-    weakness = np.where(movable, np.abs(z_box) / terms, np.inf)
     mask = np.zeros(qp.n, dtype=bool)
     mask[int(np.argmin(weakness))] = True
     return mask
 
 
-# Fixed variables, the weakest first, each freed alone by _one_free_repair;
-# and of those whose direct solve lands in the box, how many are solved
-# again with iterative refinement when the direct solve misses ``tol``.
+def _weakness(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray:
+    """|z_j| against the terms of its stationarity row, for movable fixed variables (else inf)."""
+    movable = ~part.free & (qp.lb < qp.ub)
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
+    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
+    return np.where(movable, np.abs(z_box) / terms, np.inf)
+
+
+# Fixed variables freed alone by _one_free_repair: this many from each of
+# three orders; of those solved, how many nearest a solution get the refined
+# solve; and the most rows for which it runs (each try is an exact solve).
 REPAIR_CANDIDATES = 40
 REPAIR_REFINED = 3
+REPAIR_MAX_ROWS = 500
 
 
-def _one_free_repair(qp: BoxQP, x, part: Partition, y, z_box, tol: float) -> tuple | None:
+def _one_free_repair(
+    qp: BoxQP, x, part: Partition, y, z_box, least_squares, tol: float
+) -> tuple | None:
     """The exact KKT point of the partition with one fixed variable freed, if one meets ``tol``.
 
     A partition with one free variable too few for the rows has no
     solution, and freeing the weakest bound (the smallest |z| against its
     terms) is a guess. Muscle problems whose torques lie within 1e-6 of
     what the box allows stalled there: the dual iteration's last partition
-    was one bound from exact (44 free variables for 45 rows), and the right
-    one to free was the 20th weakest. So the ``REPAIR_CANDIDATES`` weakest
-    are each tried by a direct solve (the refined one costs 6-11 ms there,
-    dozens of refinement steps), checked on the original problem.
+    was one bound from exact (44 free variables for 45 rows). The right
+    bound was the 20th weakest at one seed; at others it ranked 292nd (and
+    18th by how much its column reduces the rows' residual at the
+    partition's least-squares point) or 92nd (29th by the residual at x). So
+    ``REPAIR_CANDIDATES`` from each order are tried by a direct solve; on
+    these ill-conditioned systems the right partition's direct solve can
+    leave the box by 6e-9 or miss the rows (the refined one meets 1e-16), so
+    the ``REPAIR_REFINED`` with the smallest residuals are solved again
+    refined (6-11 ms each there). Each answer is checked on the original
+    problem. Not above ``REPAIR_MAX_ROWS`` rows, where each try costs far more.
     """
-    movable = ~part.free & (qp.lb < qp.ub)
-    if not movable.any():
+    weakness = _weakness(qp, part, x, y, z_box)
+    movable = np.isfinite(weakness)
+    if qp.m > REPAIR_MAX_ROWS or not movable.any():
         return None
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
-    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
-    weakness = np.where(movable, np.abs(z_box) / terms, np.inf)
-    inside_box = []
-    for j in np.argsort(weakness)[: min(REPAIR_CANDIDATES, int(movable.sum()))]:
+    near = []
+    for j in _repair_candidates(qp, part, weakness, (x, least_squares)):
         lower, upper = part.lower.copy(), part.upper.copy()
         lower[j] = upper[j] = False
         candidate = Partition(lower, upper)
-        found = _exact_inside(qp, x, candidate, None)
-        if found is not None and found[3] <= tol:
-            return found
-        if found is not None:
-            inside_box.append((found[3], int(j), candidate))
-    # The direct solve of the right partition can miss tol on an
-    # ill-conditioned system (9e-10 where the refined one gave 1e-15): the
-    # candidates nearest tol get the refined solve.
-    for _, _, candidate in sorted(inside_box, key=lambda c: c[:2])[:REPAIR_REFINED]:
-        found = _exact_inside(qp, x, candidate, y)
-        if found is not None and found[3] <= tol:
-            return found
+        point = np.where(lower, qp.lb, np.where(upper, qp.ub, x))
+        checked = _checked(qp, solve_on_partition(qp, point, candidate, None), candidate, tol)
+        if checked is not None and checked[0] is not None:
+            return checked[0]
+        if checked is not None:
+            near.append((checked[1], j, point, candidate))
+    for _, _, point, candidate in sorted(near, key=lambda c: c[:2])[:REPAIR_REFINED]:
+        checked = _checked(qp, solve_on_partition(qp, point, candidate, y), candidate, tol)
+        if checked is not None and checked[0] is not None:
+            return checked[0]
     return None
 
 
-def _exact_inside(qp: BoxQP, x, part: Partition, y) -> tuple | None:
-    """(x, y, partition, residual) of the solve on the partition, if in the box and on the rows."""
-    point = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
-    solved = solve_on_partition(qp, point, part, y)
-    if solved is None or not _rows_met(qp, solved[0]):
+def _checked(qp: BoxQP, solved, part: Partition, tol: float) -> tuple | None:
+    """``(answer or None, residual)`` of a solve on a partition, None without a solve.
+
+    The residual is taken at the point clipped to the box: the rows, the box
+    (through the clip) and the multipliers' signs in one number. The answer
+    ``(x, y, partition, residual)`` is there when it meets ``tol`` in the box.
+    """
+    if solved is None:
         return None
     inside = clip_to_box(solved[0], qp.lb, qp.ub)
-    if inside is None:
-        return None
-    return inside, solved[1], part, partition_residual(qp, inside, solved[1], part)
+    point = np.clip(solved[0], qp.lb, qp.ub) if inside is None else inside
+    res = partition_residual(qp, point, solved[1], part)
+    exact = inside is not None and res <= tol and _rows_met(qp, solved[0])
+    return ((inside, solved[1], part, res) if exact else None), res
+
+
+def _repair_candidates(qp: BoxQP, part: Partition, weakness, points) -> list[int]:
+    """Movable fixed variables to free: the weakest bounds, then at each point those
+    whose columns best reduce the rows' residual, moving off their bound."""
+    movable = np.isfinite(weakness)
+    orders = [np.argsort(weakness)]
+    A = qp.A
+    norms = np.sqrt(
+        np.asarray(abs(A).power(2).sum(axis=0)).ravel() if spa.issparse(A) else (A * A).sum(axis=0)
+    )
+    for point in points:
+        # Off a lower bound x_j grows, off an upper one it shrinks.
+        reduction = (A.T @ (qp.b - A @ point)) / (norms + np.finfo(float).tiny)
+        reduction = np.where(part.upper, -reduction, reduction)
+        orders.append(np.argsort(np.where(movable, -reduction, np.inf)))
+    count = min(REPAIR_CANDIDATES, int(movable.sum()))
+    return list(dict.fromkeys(int(j) for order in orders for j in order[:count]))

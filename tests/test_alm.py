@@ -216,8 +216,9 @@ def test_crossover_on_inconsistent_rows_stops_after_a_few_solves(monkeypatch):
     # A duplicated row whose b is off by 1e-6: no partition has a solution,
     # so every sign looks right; the weakest bound is freed only a few times
     # (without the cap a review measured 24-41 exact solves per crossover).
-    # The one-free repair adds direct solves (no refinement, y not given),
-    # once per crossover and at most REPAIR_CANDIDATES of them.
+    # The one-free repair adds, once per crossover, direct solves (no
+    # refinement, y not given; at most REPAIR_CANDIDATES from each of its
+    # three orders) and REPAIR_REFINED refined ones.
     from qpsolvers_partition import _crossover
     from qpsolvers_partition._validation import normalize
 
@@ -235,8 +236,8 @@ def test_crossover_on_inconsistent_rows_stops_after_a_few_solves(monkeypatch):
     monkeypatch.setattr(_crossover, "solve_on_partition", counting)
     y = np.concatenate([exact.y, [0.0]])
     assert _crossover.crossover(qp, exact.x, start, y, 1e-12) is None
-    assert sum(solves) <= 5  # refined solves
-    assert len(solves) - sum(solves) <= _crossover.REPAIR_CANDIDATES
+    assert sum(solves) <= 5 + _crossover.REPAIR_REFINED  # refined solves
+    assert len(solves) - sum(solves) <= 3 * _crossover.REPAIR_CANDIDATES
 
 
 def _cont050() -> qpsolvers.Problem:

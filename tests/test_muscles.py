@@ -74,12 +74,14 @@ def test_torques_at_the_edge_of_capacity(seed):
         assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
 
 
-@pytest.mark.parametrize("seed", [31, 104, 110])
+@pytest.mark.parametrize("seed", [31, 71, 104, 110, 116])
 def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     # The dual iteration stalls one bound from the exact partition (44 free
     # variables for 45 rows at seed 104, so no solution on it); the
-    # crossover frees each of the weakest bounds alone and keeps the exact
-    # solve that meets tol (the right one was the 20th weakest).
+    # crossover frees single bounds, in three orders, and keeps the exact
+    # solve that meets tol (the right one: 20th weakest at seed 104, 18th
+    # by the residual at the least-squares point at 71, 29th by the
+    # residual at the point at 116).
     problem = edge_load_problem(seed)
     sol = solve(problem)
     assert sol.found and "crossover" in sol.extras["safeguards"]
