@@ -91,3 +91,22 @@ def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
         assert peer.found
         peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
         assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+
+
+@pytest.mark.parametrize("seed", [31, 104, 110])
+def test_edge_of_capacity_with_rows_in_other_units(seed):
+    # The same problems with each row scaled by 10^u, u uniform in [-3, 3]
+    # (the exact solves balance rows by powers of 2; the repair's residual
+    # orders see the rows as given). Each stalled before the repair.
+    base = edge_load_problem(seed)
+    r = 10 ** np.random.default_rng(1000 + seed).uniform(-3, 3, base.A.shape[0])
+    problem = qpsolvers.Problem(
+        base.P, base.q, A=r[:, None] * base.A, b=r * base.b, lb=base.lb, ub=base.ub
+    )
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
+    if "piqp" in qpsolvers.available_solvers:
+        peer = qpsolvers.solve_problem(base, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+        assert peer.found
+        peer_obj = 0.5 * peer.x @ (base.P @ peer.x) + base.q @ peer.x
+        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
