@@ -145,11 +145,16 @@ def _one_free_repair(
     leave the box by 6e-9 or miss the rows (the refined one meets 1e-16), so
     the ``REPAIR_REFINED`` with the smallest residuals are solved again
     refined (6-11 ms each there). Each answer is checked on the original
-    problem. Not above ``REPAIR_MAX_ROWS`` rows, where each try costs far more.
+    problem. Only for a diagonal P (each try a Schur complement solve) and
+    up to ``REPAIR_MAX_ROWS`` rows: with a dense P of n = 500 each try is a
+    dense augmented solve, and on nearly inconsistent rows (no partition has
+    a solution) the repair added 0.2-2.5 s to each crossover (a review).
     """
+    if qp.diag is None or qp.m > REPAIR_MAX_ROWS:
+        return None
     weakness = _weakness(qp, part, x, y, z_box)
     movable = np.isfinite(weakness)
-    if qp.m > REPAIR_MAX_ROWS or not movable.any():
+    if not movable.any():
         return None
     near = []
     for j in _repair_candidates(qp, part, weakness, (x, least_squares)):
