@@ -67,11 +67,7 @@ def test_torques_at_the_edge_of_capacity(seed):
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
     # Clarabel stops short of its tolerances here; PIQP solves them.
-    if "piqp" in qpsolvers.available_solvers:
-        peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
-        assert peer.found
-        peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x  # PIQP leaves obj None
-        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+    _assert_piqp_objective(problem, sol.obj)
 
 
 @pytest.mark.parametrize("seed", [31, 71, 104, 110, 116])
@@ -86,11 +82,7 @@ def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     sol = solve(problem)
     assert sol.found and "crossover" in sol.extras["safeguards"]
     assert qpsolvers_kkt_rel(sol) <= 1e-11
-    if "piqp" in qpsolvers.available_solvers:
-        peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
-        assert peer.found
-        peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
-        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+    _assert_piqp_objective(problem, sol.obj)
 
 
 @pytest.mark.parametrize("seed", [31, 104, 110])
@@ -105,8 +97,14 @@ def test_edge_of_capacity_with_rows_in_other_units(seed):
     )
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
-    if "piqp" in qpsolvers.available_solvers:
-        peer = qpsolvers.solve_problem(base, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
-        assert peer.found
-        peer_obj = 0.5 * peer.x @ (base.P @ peer.x) + base.q @ peer.x
-        assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+    _assert_piqp_objective(base, sol.obj)  # the same objective as the unscaled rows'
+
+
+def _assert_piqp_objective(problem, objective: float) -> None:
+    """PIQP at 1e-10 solves the problem, to the same objective within 1e-8 (relative)."""
+    if "piqp" not in qpsolvers.available_solvers:
+        return
+    peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+    assert peer.found
+    peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x  # PIQP leaves obj None
+    assert abs(objective - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
