@@ -161,28 +161,28 @@ def _one_free_repair(
         lower, upper = part.lower.copy(), part.upper.copy()
         lower[j] = upper[j] = False
         candidate = Partition(lower, upper)
-        point = np.where(lower, qp.lb, np.where(upper, qp.ub, x))
-        checked = _checked(qp, solve_on_partition(qp, point, candidate, None), candidate, tol)
-        if checked is not None and checked[0] is not None:
-            return checked[0]
-        if checked is not None:
-            near.append((checked[1], j, point, candidate))
-    for _, _, point, candidate in sorted(near, key=lambda c: c[:2])[:REPAIR_REFINED]:
-        checked = _checked(qp, solve_on_partition(qp, point, candidate, y), candidate, tol)
-        if checked is not None and checked[0] is not None:
-            return checked[0]
+        # The solve puts the fixed variables at their bounds itself.
+        solved = solve_on_partition(qp, x, candidate, None)
+        if solved is None:
+            continue
+        answer, res = _checked(qp, solved, candidate, tol)
+        if answer is not None:
+            return answer
+        near.append((res, j, candidate))
+    for _, _, candidate in sorted(near, key=lambda c: c[:2])[:REPAIR_REFINED]:
+        solved = solve_on_partition(qp, x, candidate, y)
+        if solved is not None and (answer := _checked(qp, solved, candidate, tol)[0]) is not None:
+            return answer
     return None
 
 
-def _checked(qp: BoxQP, solved, part: Partition, tol: float) -> tuple | None:
-    """``(answer or None, residual)`` of a solve on a partition, None without a solve.
+def _checked(qp: BoxQP, solved: tuple, part: Partition, tol: float) -> tuple:
+    """``(answer or None, residual)`` of a solve on a partition.
 
     The residual is taken at the point clipped to the box: the rows, the box
     (through the clip) and the multipliers' signs in one number. The answer
     ``(x, y, partition, residual)`` is there when it meets ``tol`` in the box.
     """
-    if solved is None:
-        return None
     inside = clip_to_box(solved[0], qp.lb, qp.ub)
     point = np.clip(solved[0], qp.lb, qp.ub) if inside is None else inside
     res = partition_residual(qp, point, solved[1], part)
