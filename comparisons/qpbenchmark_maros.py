@@ -16,7 +16,9 @@ environment of its own; see docs/results_maros.md). The test set is a
   qpsolvers/maros_meszaros_qpbenchmark (``maros_meszaros.py``, Apache-2.0,
   Copyright 2022 Stephane Caron, 2023-2024 Inria): same reading of the
   sif2mat ``.mat`` files, same split into equalities and inequalities, same
-  known solver issues and timeouts, sparse solvers only. It reads
+  known solver issues and timeouts, sparse solvers only, and partition's
+  ``time_limit`` set to each settings group's time limit, as qpbenchmark
+  does for OSQP and HiGHS. It reads
   ``comparisons/data/maros/`` (the equality + box subset, 51 of the 138
   problems) unless ``--data-dir`` points elsewhere, e.g. at the upstream
   ``data/`` directory;
@@ -26,14 +28,15 @@ environment of its own; see docs/results_maros.md). The test set is a
   constraints, dense matrices, dense solvers such as DAQP included).
 
 qpbenchmark passes the time limit to the solvers that have one (OSQP, HiGHS
-here) and cannot stop the others (partition, ProxQP, PIQP, Clarabel). Those
-run to their end; qpbenchmark then counts a solve as a success if its
-residuals pass, whatever its runtime, and charges the measured runtime in the
-shifted geometric mean. Only a solve that returns no solution is charged the
-time limit. Upstream skips pairs it measured to run far beyond the limit
-(``known_solver_timeouts``). ``--hard-limit S`` bounds the run instead: each
-solve runs in a forked child, killed after S seconds and then recorded as
-not found, i.e. a failure charged the time limit.
+here, and partition's ``time_limit`` through this module) and cannot stop the
+others (ProxQP, PIQP, Clarabel). Those run to their end; qpbenchmark then
+counts a solve as a success if its residuals pass, whatever its runtime, and
+charges the measured runtime in the shifted geometric mean. Only a solve that
+returns no solution is charged the time limit. Upstream skips pairs it
+measured to run far beyond the limit (``known_solver_timeouts``).
+``--hard-limit S`` bounds the run instead: each solve runs in a forked child,
+killed after S seconds and then recorded as not found, i.e. a failure charged
+the time limit.
 """
 
 from __future__ import annotations
@@ -117,7 +120,8 @@ def register_partition() -> None:
     ``SolverSettings.IMPLEMENTED_SOLVERS``, created empty. Partition's
     defaults (relative residual 1e-12 per equality row) are tighter than every
     settings group's 1e-9 absolute target, and ``eps_abs`` would only loosen
-    them, so its dict stays empty in every group. Must run before any
+    them, so its dict holds only the time limit (set with the other
+    solvers' in ``MarosMeszaros.define_solver_settings``). Must run before any
     ``SolverSettings`` is built.
     """
     SolverSettings.IMPLEMENTED_SOLVERS.add(PARTITION)
@@ -270,6 +274,9 @@ class MarosMeszaros(qpbenchmark.TestSet):
             raise ValueError(f"settings {sorted(unknown)} unknown: {sorted(self.solver_settings)}")
         self.solver_settings = {k: self.solver_settings[k] for k in self.kept_settings}
         self.tolerances = {k: self.tolerances[k] for k in self.kept_settings}
+        for name, group in self.solver_settings.items():
+            # qpbenchmark's set_time_limit knows only its own table of solvers.
+            group.set_param(PARTITION, "time_limit", self.tolerances[name].runtime)
 
     def _keep(self, problem: qpbenchmark.Problem) -> bool:
         n = problem.q.size

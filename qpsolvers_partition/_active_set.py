@@ -36,12 +36,13 @@ exceeds w'b.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as spa
 
-from . import _newton
+from . import _deadline, _newton
 from ._box import BoxPoint, DenseCurvature, DiagonalCurvature, Partition
 from ._crossover import crossover
 from ._kkt import (
@@ -105,6 +106,8 @@ class Settings:
     tol: float = 1e-12
     #: Absolute tolerance added to the row tolerance.
     eps_abs: float = 0.0
+    #: Seconds from the call after which the solve ends with status ``time_limit``.
+    time_limit: float = math.inf
     verbose: bool = False
 
 
@@ -440,6 +443,7 @@ def solve_dual(
     reduced, factored = None, None
     # The iterate at index k is the point after k + 1 Newton steps.
     for k in range(max(steps - 1, 0), settings.max_iter + 1):
+        _deadline.check()
         abs_g = np.abs(it.g)
         tol = dual.row_tolerance(it.point.x, settings, exact=False)
         res = float((abs_g / tol).max()) if m else 0.0

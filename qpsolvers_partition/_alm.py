@@ -49,6 +49,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse as spa
 
+from . import _deadline
 from ._active_set import Result, Settings
 from ._alm_system import NewtonSystem, outer_indices
 from ._box import Partition
@@ -140,6 +141,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     definite = not original.singular
     previous_part = Partition(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
     for k in range(1, MAX_OUTER + 1):
+        _deadline.check()
         limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
         x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
         if x is None:
@@ -262,6 +264,7 @@ def _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit: int):
     P, A = system.P, system.A
     anchor = x.copy()
     for step in range(limit):
+        _deadline.check()
         rows = A @ x - qp.b
         w = x + z / tau
         outside = tau * (w - np.clip(w, qp.lb, qp.ub))

@@ -20,6 +20,7 @@ import numpy as np
 from qpsolvers import ProblemError
 from scipy.linalg import lapack
 
+from . import _deadline
 from ._kkt import DiagonalSchur, cholesky, cholesky_solve
 from ._sparse_schur import SparseDiagonalSchur, sparse_gram_plan
 
@@ -164,6 +165,7 @@ class DenseCurvature:
         best, closest = np.inf, None
         tries = BLOCK_PIVOT_TRIES
         while True:
+            _deadline.check()
             point = self.on_partition(c, part)
             wrong = self._infeasible(point.x, c, part)
             count = int(wrong.sum())
@@ -198,6 +200,7 @@ class DenseCurvature:
         upper = (start.partition.upper | (x >= ub)) & ~lower
         x = np.where(lower, lb, np.where(upper, ub, x))
         for steps in range(1, PRIMAL_STEPS_PER_VARIABLE * x.size + 1):  # noqa: B007
+            _deadline.check()
             part = Partition(lower, upper)
             point = self.on_partition(c, part)
             step, moved, blocked = blocked_step(x, point.x, part, lb, ub)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as spa
 
+from . import _deadline
 from ._box import Partition, blocked_step
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
@@ -44,6 +45,7 @@ def crossover(
     x = np.clip(x, qp.lb, qp.ub)
     weakest = 0
     for _ in range(CROSSOVER_STEPS):
+        _deadline.check()
         key = (part.lower.tobytes(), part.upper.tobytes())
         if key in seen:
             return None
@@ -158,6 +160,7 @@ def _one_free_repair(
         return None
     near = []
     for j in _repair_candidates(qp, part, weakness, (x, least_squares)):
+        _deadline.check()
         lower, upper = part.lower.copy(), part.upper.copy()
         lower[j] = upper[j] = False
         candidate = Partition(lower, upper)

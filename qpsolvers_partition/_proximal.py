@@ -46,6 +46,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse as spa
 
+from . import _deadline
 from ._active_set import (
     CERTIFICATE_MARGIN,
     Result,
@@ -142,6 +143,7 @@ def solve_proximal(
     stalls = 0
     best: tuple | None = None
     for k in range(1, MAX_OUTER + 1):
+        _deadline.check()
         inner_settings = _inner_settings(qp, settings, anchor[: qp.n], previous_res)
         sub = solve_dual(
             _subproblem(work, lift, rho, anchor, DELTA * rho, y_anchor), inner_settings, part

@@ -339,9 +339,15 @@ def check_settings(settings: dict) -> None:
     ``max_iter`` an integer of at least 1, ``tol`` a finite number above 0,
     ``eps_abs`` a finite number of at least 0 (NaN and infinity passed
     silently before: a NaN ``tol`` ended stalled, an infinite ``eps_abs``
-    accepted any x).
+    accepted any x), ``time_limit`` a number above 0 (infinity: no limit).
     """
-    for name, low, strict in (("max_iter", 1, False), ("tol", 0.0, True), ("eps_abs", 0.0, False)):
+    checks = (
+        ("max_iter", 1, False, True),
+        ("tol", 0.0, True, True),
+        ("eps_abs", 0.0, False, True),
+        ("time_limit", 0.0, True, False),
+    )
+    for name, low, strict, finite in checks:
         if name not in settings:
             continue
         value = settings[name]
@@ -350,8 +356,10 @@ def check_settings(settings: dict) -> None:
         if isinstance(value, bool) or not isinstance(value, kinds):
             kind = "an integer" if integral else "a real number"
             raise ParamError(f"{name} must be {kind}, got {value!r}")
-        if not (math.isfinite(value) and (value > low if strict else value >= low)):
-            bound = f"{'' if integral else 'finite and '}{'>' if strict else '>='} {low}"
+        in_range = value > low if strict else value >= low
+        if not ((math.isfinite(value) or not finite) and in_range):
+            finite_ = "finite and " if finite and not integral else ""
+            bound = f"{finite_}{'>' if strict else '>='} {low}"
             raise ParamError(f"{name} must be {bound}, got {value!r}")
 
 

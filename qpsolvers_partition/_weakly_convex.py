@@ -46,6 +46,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as spa
 
+from . import _deadline
 from ._active_set import Result, Settings, solve_dual
 from ._box import Partition
 from ._polish import NEAR_BOUND, polish
@@ -87,6 +88,7 @@ def solve_weakly_convex(
     inner = 0
     status = "max_iter"
     for k in range(1, MAX_OUTER + 1):
+        _deadline.check()
         info = {"proximal_iterations": k}
         sub = solve_dual(shifted(qp, tau, anchor), settings, part)
         inner += sub.iterations

@@ -15,6 +15,7 @@ seeds the fixed set from the bounds it touches, ``active_set`` seeds it directly
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -23,6 +24,7 @@ from qpsolvers import ActiveSet, ParamError, Problem, Solution, SolverError
 from ._active_set import RANK_DEFICIENT, Result, Settings, solve_dual
 from ._alm import solve_alm
 from ._box import Partition
+from ._deadline import OutOfTime, deadline
 from ._inequalities import lift_point, row_multipliers
 from ._proximal import alm_first, solve_proximal
 from ._residuals import kkt_point
@@ -44,6 +46,11 @@ def default_max_iter(n: int) -> int:
 
 
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
+
+# Status of a solve that the ``time_limit`` setting ended (checked between the
+# steps of every iteration, so a solve may overrun by one step: one
+# factorisation).
+TIME_LIMIT = "time_limit"
 
 
 def partition_solve_problem(
@@ -71,7 +78,10 @@ def partition_solve_problem(
     settings :
         ``max_iter`` (default 3n within [200, 3000] for a definite P
         without G, 200 otherwise), ``tol`` (relative equality tolerance per
-        row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0) and
+        row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0),
+        ``time_limit`` (seconds from the call, default none: past it the
+        solve ends with status ``time_limit``; it is checked between steps,
+        so a solve may overrun by one step, one factorisation) and
         ``active_set`` (a ``qpsolvers.ActiveSet`` seeding the fixed set).
 
     Returns
@@ -79,7 +89,8 @@ def partition_solve_problem(
     :
         Solution with ``x``, ``y``, ``z``, ``z_box``, ``obj``, ``found`` and
         ``extras``: ``status`` (``optimal``, ``primal_infeasible``,
-        ``dual_infeasible``, ``max_iter``, ``stalled`` or ``nonconvex``), ``iterations``,
+        ``dual_infeasible``, ``max_iter``, ``stalled``, ``time_limit`` or
+        ``nonconvex``), ``iterations`` (0 after a time limit),
         ``active_set``, ``kkt`` (absolute and relative residuals),
         ``safeguards``, ``proximal_iterations`` and ``rho`` (singular P or
         G only) and, when infeasible, ``certificate``: a vector ``w`` with
@@ -135,16 +146,13 @@ def solve_with_curvature(
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
     try:
-        if qp.nonconvexity:
-            result, info = solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
-        elif qp.singular:
-            result, info = _solve_semidefinite(qp, options, seed, _anchor(qp, initvals))
-        else:
-            # Only here: the proximal loops keep 200 for their subproblems,
-            # where a stall only means a retreat.
-            if "max_iter" not in settings:
-                options.max_iter = default_max_iter(qp.n)
-            result, info = _solve_definite(qp, options, seed), {}
+        if options.time_limit < math.inf:
+            with deadline(build_start, options.time_limit):
+                result, info = _solve(qp, options, seed, initvals, settings)
+        else:  # the context costs 1.7 us, 3% of a small problem's solve
+            result, info = _solve(qp, options, seed, initvals, settings)
+    except OutOfTime:
+        result, info = Result(TIME_LIMIT, None, None, 0, None), {}
     except KeyError as e:  # qpsolvers would report a KeyError as "not installed"
         raise SolverError(f"partition solver internal error: {e!r}") from e
     solution = _solution(problem, qp, result)
@@ -152,6 +160,19 @@ def solve_with_curvature(
     solution.build_time = solve_start - build_start
     solution.solve_time = time.perf_counter() - solve_start
     return solution, curvature
+
+
+def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tuple[Result, dict]:
+    """The path of the problem's curvature: weakly nonconvex, semidefinite or definite."""
+    if qp.nonconvexity:
+        return solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
+    if qp.singular:
+        return _solve_semidefinite(qp, options, seed, _anchor(qp, initvals))
+    # Only here: the proximal loops keep 200 for their subproblems, where a
+    # stall only means a retreat.
+    if "max_iter" not in settings:
+        options.max_iter = default_max_iter(qp.n)
+    return _solve_definite(qp, options, seed), {}
 
 
 def partition_solve_qp(

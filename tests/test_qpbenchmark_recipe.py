@@ -85,7 +85,7 @@ def test_partition_is_run_with_qpbenchmark_settings(recipe):
     assert list(test_set.tolerances) == ["high_accuracy"]
     high = test_set.tolerances["high_accuracy"]
     assert (high.primal, high.dual, high.gap, high.runtime) == (1e-9, 1e-9, 1e-9, 10.0)
-    assert test_set.solver_settings["high_accuracy"]["partition"] == {}
+    assert test_set.solver_settings["high_accuracy"]["partition"] == {"time_limit": 10.0}
     assert test_set.solver_settings["high_accuracy"]["osqp"]["time_limit"] == 10.0
 
 

@@ -150,6 +150,11 @@ def test_unknown_setting():
         ("tol", 0.0),
         ("eps_abs", float("inf")),
         ("eps_abs", -1e-9),
+        ("time_limit", 0.0),
+        ("time_limit", -1.0),
+        ("time_limit", float("nan")),
+        ("time_limit", "1"),
+        ("time_limit", True),
     ],
 )
 def test_bad_setting_values(setting, value):

@@ -1,0 +1,97 @@
+"""The ``time_limit`` setting: every iteration path ends with status ``time_limit`` past it."""
+
+import time
+
+import numpy as np
+import pytest
+import qpsolvers
+from problems import random_problem, solve, staircase_problem
+
+from comparisons.corpora import maros
+from qpsolvers_partition.sequence import PartitionSolver
+
+# Far below the time of any check after validation: the first check stops.
+PAST = 1e-12
+
+
+def semidefinite_problem(dense: bool) -> qpsolvers.Problem:
+    """A feasible problem whose P has rank 10 of 30: the proximal loop (diagonal
+    P) or the augmented Lagrangian first (dense P)."""
+    rng = np.random.default_rng(3)
+    n, m = 30, 8
+    if dense:
+        M = rng.standard_normal((n, 10))
+        P = M @ M.T
+    else:
+        P = np.diag(np.where(np.arange(n) < 10, 1.0, 0.0))
+    A = rng.standard_normal((m, n))
+    x = rng.uniform(0.0, 1.0, n)
+    q = rng.standard_normal(n)
+    return qpsolvers.Problem(P, q, A=A, b=A @ x, lb=np.zeros(n), ub=np.ones(n))
+
+
+def weakly_nonconvex_problem() -> qpsolvers.Problem:
+    rng = np.random.default_rng(4)
+    n, m = 20, 5
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    eig = np.linspace(1.0, 2.0, n)
+    eig[0] = -1e-7
+    A = rng.standard_normal((m, n))
+    x = rng.uniform(0.0, 1.0, n)
+    P = Q @ np.diag(eig) @ Q.T
+    return qpsolvers.Problem(
+        (P + P.T) / 2, rng.standard_normal(n), A=A, b=A @ x, lb=np.zeros(n), ub=np.ones(n)
+    )
+
+
+PATHS = {
+    # The dual iteration's box QPs of a dense P.
+    "dense definite P": lambda: random_problem(0, 30, 8, dense_P=True, load=5.0),
+    # The dual iteration with a sparse Schur complement.
+    "sparse rows": lambda: staircase_problem(0, 40),
+    "proximal loop": lambda: semidefinite_problem(dense=False),
+    "augmented Lagrangian": lambda: semidefinite_problem(dense=True),
+    "weakly nonconvex": weakly_nonconvex_problem,
+    "inequalities": lambda: qpsolvers.Problem(
+        np.eye(3), -np.ones(3), G=np.ones((1, 3)), h=np.ones(1), lb=np.zeros(3)
+    ),
+}
+
+
+@pytest.mark.parametrize("path", sorted(PATHS))
+def test_a_passed_time_limit_ends_every_path(path):
+    problem = PATHS[path]()
+    assert solve(problem).found  # the path solves it without a limit
+    sol = solve(problem, time_limit=PAST)
+    assert not sol.found
+    assert sol.extras["status"] == "time_limit"
+    assert sol.x is None and sol.extras["iterations"] == 0
+
+
+def test_the_limit_ends_with_its_solve():
+    problem = PATHS["proximal loop"]()
+    assert solve(problem, time_limit=PAST).extras["status"] == "time_limit"
+    # The deadline does not outlive its solve.
+    after = solve(problem)
+    assert after.found and after.extras["status"] == "optimal"
+    assert solve(problem, time_limit=float("inf")).found
+    assert solve(problem, time_limit=60).found
+
+
+def test_a_long_solve_stops_near_its_limit():
+    # CVXQP3_M runs for more than 600 s without a limit (measured, session 11);
+    # each check comes within a step (up to 2 s a step here).
+    (bench,) = maros.load(max_n=100_000, names={"CVXQP3_M"})
+    start = time.perf_counter()
+    sol = solve(bench.problem, time_limit=1.0)
+    elapsed = time.perf_counter() - start
+    assert sol.extras["status"] == "time_limit" and not sol.found
+    assert elapsed < 30.0
+
+
+def test_partition_solver_passes_the_limit_on():
+    problem = PATHS["sparse rows"]()
+    solver = PartitionSolver(time_limit=PAST)
+    assert solver.solve(problem).extras["status"] == "time_limit"
+    assert solver.active_set is None  # nothing to warm-start from
+
