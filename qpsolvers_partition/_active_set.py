@@ -386,6 +386,9 @@ def solve_dual(
         )
         if isinstance(lean, _newton.Converged):
             return _lean_result(qp, lean)
+    # Before the first step below (a Schur complement and its factor), and
+    # after a kernel that stopped at the deadline.
+    _deadline.check()
     dual = DualProblem(qp)
     m = qp.m
     safeguards: list = []
@@ -443,7 +446,6 @@ def solve_dual(
     reduced, factored = None, None
     # The iterate at index k is the point after k + 1 Newton steps.
     for k in range(max(steps - 1, 0), settings.max_iter + 1):
-        _deadline.check()
         abs_g = np.abs(it.g)
         tol = dual.row_tolerance(it.point.x, settings, exact=False)
         res = float((abs_g / tol).max()) if m else 0.0
@@ -462,6 +464,8 @@ def solve_dual(
                 if refined is not None:
                     (it, res), k = refined, k + 1
             return _result("optimal", dual, it, k, safeguards, residual=res)
+        # After the convergence test: a converged iterate is returned.
+        _deadline.check()
         size = float(np.abs(it.y).max())
         if previous is not None:
             last_free, last_res, last_value, last_size, last_y = previous

@@ -140,78 +140,85 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
     closest = (np.inf, None, None, None)
     definite = not original.singular
     previous_part = Partition(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
-    for k in range(1, MAX_OUTER + 1):
-        _deadline.check()
-        limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
-        x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
-        if x is None:
-            return None
-        newton += steps
-        # Semismooth Newton that does not converge (LP-like rows of P, steps
-        # that cross one bound at a time) is better left to the fallback.
-        unconverged = unconverged + 1 if steps == limit else 0
-        if unconverged >= MAX_UNCONVERGED:
-            break
-        rows = A @ x - qp.b
-        w = x + z / tau
-        y = y + sigma * rows
-        z = tau * (w - np.clip(w, qp.lb, qp.ub))
-        new_part = Partition(z < 0.0, z > 0.0)
-        x_orig, y_orig = D * x, E * y
-        res = partition_residual(original, x_orig, y_orig, new_part)
-        # LP-like variables sit at a bound with z = 0 (QSCSD8: 80 of them);
-        # left free, the polish moves them along the face, out of the box.
-        found = []
-        # Far from the solution (res above POLISH_EARLY) the iterate's own
-        # partition is polished only once it repeats: on CONT-101 the two
-        # polishes of changing partitions at res 0.1 failed at 1.2 s each.
-        repeated = res <= POLISH_EARLY or _same(new_part, previous_part)
-        previous_part = new_part
-        candidates = candidate_partitions(original, x_orig, new_part, repeated, res)
-        for candidate in candidates:
-            if definite and accepted is not None and _same(candidate, accepted[3]):
-                # x is unique on a partition when P is definite: polished
-                # again it would only round differently (CONT-200: 1.1e-14,
-                # 1.05e-14, 8.8e-15, at 1.8 s each).
-                continue
-            polished = polish(original, x_orig, candidate, y_orig)
-            if polished is not None:
-                pres = partition_residual(original, *polished, candidate)
-                found.append((pres, *polished, candidate, "exact_polish"))
-        # Several bounds away from an exact partition (degenerate faces), a
-        # few active-set steps on the original problem finish the job.
-        exact = any(f[0] <= settings.tol for f in found)
-        if accepted is None and not exact and res <= POLISH_BELOW and crossings < CROSSINGS:
-            crossings += 1
-            crossed = crossover(original, x_orig, candidates[-1], y_orig, settings.tol)
-            if crossed is not None:
-                found.append((crossed[3], *crossed[:3], "crossover"))
-        for pres, px, py, candidate, how in found:
-            if pres <= settings.tol and (accepted is None or pres < accepted[0]):
-                deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
-                accepted = (pres, px, py, candidate, how)
-        # A polish within tol but above rounding (a slightly wrong partition
-        # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
-        # the exact partition a few iterations later.
-        if accepted is not None and (accepted[0] <= EXACT or k >= deadline):
-            return _found(accepted, newton)
-        if settings.verbose:
-            print(f"alm {k}: res {res:.1e} newton {steps} sigma {sigma.max():.1e} tau {tau:.1e}")
-        # Rows (and bounds) that did not contract get a larger penalty.
-        slow = np.abs(rows) > SIGMA_CONTRACTION * previous_rows
-        sigma = np.where(slow, np.minimum(sigma * SIGMA_GROWTH, SIGMA_MAX * scale), sigma)
-        bounds = float(np.abs(z).max(initial=0.0)) / tau  # how far w is outside the box
-        if bounds > SIGMA_CONTRACTION * previous_bounds:
-            tau = min(tau * SIGMA_GROWTH, SIGMA_MAX * scale)
-        previous_rows, previous_bounds = np.abs(rows), bounds
-        # The polish, not the inner solve, gives the digits: past INNER_FLOOR
-        # a semismooth Newton step at a large penalty only meets rounding.
-        inner_tol = max(min(INNER_DECREASE * inner_tol, 0.1 * res), INNER_FLOOR)
-        if res < closest[0]:
-            closest = (res, x_orig, y_orig, candidates[-1] if candidates else new_part)
-        best, stalls = (res, 0) if res < 0.5 * best else (best, stalls + 1)
-        if stalls >= STALL_ITERATIONS:
-            break
+    try:
+        for k in range(1, MAX_OUTER + 1):
+            _deadline.check()
+            limit = MAX_NEWTON if best > NEAR_SOLUTION else MAX_NEWTON_NEAR
+            x, steps = _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit)
+            if x is None:
+                return None
+            newton += steps
+            # Semismooth Newton that does not converge (LP-like rows of P, steps
+            # that cross one bound at a time) is better left to the fallback.
+            unconverged = unconverged + 1 if steps == limit else 0
+            if unconverged >= MAX_UNCONVERGED:
+                break
+            rows = A @ x - qp.b
+            w = x + z / tau
+            y = y + sigma * rows
+            z = tau * (w - np.clip(w, qp.lb, qp.ub))
+            new_part = Partition(z < 0.0, z > 0.0)
+            x_orig, y_orig = D * x, E * y
+            res = partition_residual(original, x_orig, y_orig, new_part)
+            # LP-like variables sit at a bound with z = 0 (QSCSD8: 80 of them);
+            # left free, the polish moves them along the face, out of the box.
+            found = []
+            # Far from the solution (res above POLISH_EARLY) the iterate's own
+            # partition is polished only once it repeats: on CONT-101 the two
+            # polishes of changing partitions at res 0.1 failed at 1.2 s each.
+            repeated = res <= POLISH_EARLY or _same(new_part, previous_part)
+            previous_part = new_part
+            candidates = candidate_partitions(original, x_orig, new_part, repeated, res)
+            for candidate in candidates:
+                if definite and accepted is not None and _same(candidate, accepted[3]):
+                    # x is unique on a partition when P is definite: polished
+                    # again it would only round differently (CONT-200: 1.1e-14,
+                    # 1.05e-14, 8.8e-15, at 1.8 s each).
+                    continue
+                polished = polish(original, x_orig, candidate, y_orig)
+                if polished is not None:
+                    pres = partition_residual(original, *polished, candidate)
+                    found.append((pres, *polished, candidate, "exact_polish"))
+            # Several bounds away from an exact partition (degenerate faces), a
+            # few active-set steps on the original problem finish the job.
+            exact = any(f[0] <= settings.tol for f in found)
+            if accepted is None and not exact and res <= POLISH_BELOW and crossings < CROSSINGS:
+                crossings += 1
+                crossed = crossover(original, x_orig, candidates[-1], y_orig, settings.tol)
+                if crossed is not None:
+                    found.append((crossed[3], *crossed[:3], "crossover"))
+            for pres, px, py, candidate, how in found:
+                if pres <= settings.tol and (accepted is None or pres < accepted[0]):
+                    deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
+                    accepted = (pres, px, py, candidate, how)
+            # A polish within tol but above rounding (a slightly wrong partition
+            # at a degenerate vertex: 7e-13 of terms of 2e6 seen) may give way to
+            # the exact partition a few iterations later.
+            if accepted is not None and (accepted[0] <= EXACT or k >= deadline):
+                return _found(accepted, newton)
+            if settings.verbose:
+                sigmas = f"sigma {sigma.max():.1e} tau {tau:.1e}"
+                print(f"alm {k}: res {res:.1e} newton {steps} {sigmas}")
+            # Rows (and bounds) that did not contract get a larger penalty.
+            slow = np.abs(rows) > SIGMA_CONTRACTION * previous_rows
+            sigma = np.where(slow, np.minimum(sigma * SIGMA_GROWTH, SIGMA_MAX * scale), sigma)
+            bounds = float(np.abs(z).max(initial=0.0)) / tau  # how far w is outside the box
+            if bounds > SIGMA_CONTRACTION * previous_bounds:
+                tau = min(tau * SIGMA_GROWTH, SIGMA_MAX * scale)
+            previous_rows, previous_bounds = np.abs(rows), bounds
+            # The polish, not the inner solve, gives the digits: past INNER_FLOOR
+            # a semismooth Newton step at a large penalty only meets rounding.
+            inner_tol = max(min(INNER_DECREASE * inner_tol, 0.1 * res), INNER_FLOOR)
+            if res < closest[0]:
+                closest = (res, x_orig, y_orig, candidates[-1] if candidates else new_part)
+            best, stalls = (res, 0) if res < 0.5 * best else (best, stalls + 1)
+            if stalls >= STALL_ITERATIONS:
+                break
+    except _deadline.OutOfTime:
+        # An answer within tol that was waiting for a better one is an answer.
+        if accepted is None:
+            raise
+        return _found(accepted, newton)
     if accepted is None:
         accepted = _last_crossover(original, closest, crossings, settings.tol)
     return None if accepted is None else _found(accepted, newton)

@@ -35,8 +35,18 @@ def deadline(start: float, time_limit: float):
         _DEADLINE.reset(token)
 
 
+def current() -> float:
+    """The deadline in force (a ``time.perf_counter`` value), infinite without one."""
+    return _DEADLINE.get()
+
+
+def passed() -> bool:
+    """Whether the deadline in force has passed."""
+    limit = _DEADLINE.get()
+    return limit < math.inf and time.perf_counter() > limit
+
+
 def check() -> None:
     """Raise :class:`OutOfTime` when the deadline has passed (a no-op without one)."""
-    limit = _DEADLINE.get()
-    if limit < math.inf and time.perf_counter() > limit:
+    if passed():
         raise OutOfTime

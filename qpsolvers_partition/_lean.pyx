@@ -26,11 +26,13 @@ from libc.string cimport memcpy
 from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk
 from scipy.linalg.cython_lapack cimport dpotf2, dpotrf, dpotrs
 
+from time import perf_counter
+
 import numpy as np
 
 # Why the loop stopped without converging (the last item it returns).
 STOPS = ("converged or max_steps", "nearly linear", "line search without increase",
-         "rounding on one piece", "infeasible", "not an ascent direction")
+         "rounding on one piece", "infeasible", "not an ascent direction", "time limit")
 # Must match _kkt.RANK_TOL (the other constants are passed in by _newton).
 cdef double RANK_TOL = 1e-14
 # All bits of a double but its sign.
@@ -544,6 +546,7 @@ def newton_loop(
     double prox_start,
     double prox_solved,
     double certificate_margin,
+    double deadline,
 ):
     """Globalised Newton steps on the dual; see ``_newton`` and ``_active_set``.
 
@@ -558,7 +561,8 @@ def newton_loop(
     one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
 
     ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
-    tolerance of the caller's rows. A must have rows (m > 0: LAPACK's
+    tolerance of the caller's rows. Past ``deadline`` (a ``time.perf_counter``
+    value; infinite: none), checked before each step, the loop stops. A must have rows (m > 0: LAPACK's
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
@@ -579,6 +583,7 @@ def newton_loop(
     cdef double t, ta, tb, sa, sb, sc, best_t, best_v, v
     cdef double eps = DBL_EPSILON
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
+    cdef bint late = False
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
     work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m + 2 * n)
@@ -638,6 +643,13 @@ def newton_loop(
             _factor_shifted(S, L, prox_start * _scale_of(S))
         _solve(L, g, step)
         while k <= max_steps:
+            if deadline < INFINITY:
+                # A step costs m^2 to m^3: seconds at m = 2000 (a review).
+                with gil:
+                    late = perf_counter() > deadline
+                if late:
+                    stop = 6
+                    break
             # asc: ascent where the step starts; s0 = d'asc there.
             s0 = _dot(step, asc)
             unit = True

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _deadline
 from ._box import Partition, clip_partition
 from ._kkt import DRIFT_RATIO, REBUILD_EVERY, factor_reduced
 
@@ -152,6 +153,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         PROX_MU_START,
         PROX_SOLVED,
         CERTIFICATE_MARGIN,
+        _deadline.current(),
     )
     safeguards = ["line_search"] * searched + ["singular_schur"] * singular
     if converged:
@@ -183,6 +185,7 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
         return Handoff(y, 0, [])
     value = s0 = None
     for k in range(1, max_steps + 1):
+        _deadline.check()
         y_new = y + step
         c = q + A.T @ y_new
         u = -c * inv_p

@@ -339,7 +339,8 @@ def check_settings(settings: dict) -> None:
     ``max_iter`` an integer of at least 1, ``tol`` a finite number above 0,
     ``eps_abs`` a finite number of at least 0 (NaN and infinity passed
     silently before: a NaN ``tol`` ended stalled, an infinite ``eps_abs``
-    accepted any x), ``time_limit`` a number above 0 (infinity: no limit).
+    accepted any x), ``time_limit`` a number above 0 (infinity or None: no
+    limit).
     """
     checks = (
         ("max_iter", 1, False, True),
@@ -348,7 +349,7 @@ def check_settings(settings: dict) -> None:
         ("time_limit", 0.0, True, False),
     )
     for name, low, strict, finite in checks:
-        if name not in settings:
+        if name not in settings or (name == "time_limit" and settings[name] is None):
             continue
         value = settings[name]
         integral = name == "max_iter"
@@ -356,8 +357,12 @@ def check_settings(settings: dict) -> None:
         if isinstance(value, bool) or not isinstance(value, kinds):
             kind = "an integer" if integral else "a real number"
             raise ParamError(f"{name} must be {kind}, got {value!r}")
+        try:
+            is_finite = math.isfinite(value)
+        except OverflowError:  # an int beyond float range
+            raise ParamError(f"{name} must be within float range") from None
         in_range = value > low if strict else value >= low
-        if not ((math.isfinite(value) or not finite) and in_range):
+        if not ((is_finite or not finite) and in_range):
             finite_ = "finite and " if finite and not integral else ""
             bound = f"{finite_}{'>' if strict else '>='} {low}"
             raise ParamError(f"{name} must be {bound}, got {value!r}")

@@ -48,8 +48,8 @@ def default_max_iter(n: int) -> int:
 SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "verbose")
 
 # Status of a solve that the ``time_limit`` setting ended (checked between the
-# steps of every iteration, so a solve may overrun by one step: one
-# factorisation).
+# steps of every iteration: a solve may overrun by the work between two
+# checks, one step or a few exact solves, see docs/api.md).
 TIME_LIMIT = "time_limit"
 
 
@@ -81,7 +81,8 @@ def partition_solve_problem(
         row, default 1e-12), ``eps_abs`` (absolute tolerance, default 0),
         ``time_limit`` (seconds from the call, default none: past it the
         solve ends with status ``time_limit``; it is checked between steps,
-        so a solve may overrun by one step, one factorisation) and
+        so a solve may overrun by the work between two checks, one step or
+        a few exact solves) and
         ``active_set`` (a ``qpsolvers.ActiveSet`` seeding the fixed set).
 
     Returns
@@ -135,6 +136,8 @@ def solve_with_curvature(
             f"known settings: {sorted(SETTINGS) + ['active_set']}"
         )
     check_settings(settings)
+    if settings.get("time_limit", math.inf) is None:
+        del settings["time_limit"]  # None: no limit, the default
     qp = normalize(*problem.unpack(), curvature=curvature)
     if curvature is None and qp.ineq is None:
         curvature = (qp.diag, qp.P, qp.singular, qp.nonconvexity)

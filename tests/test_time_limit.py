@@ -8,6 +8,7 @@ import qpsolvers
 from problems import random_problem, solve, staircase_problem
 
 from comparisons.corpora import maros
+from qpsolvers_partition import _alm, _deadline
 from qpsolvers_partition.sequence import PartitionSolver
 
 # Far below the time of any check after validation: the first check stops.
@@ -45,6 +46,8 @@ def weakly_nonconvex_problem() -> qpsolvers.Problem:
 
 
 PATHS = {
+    # The compiled kernel (diagonal P, dense A), or its numpy fallback.
+    "lean loop": lambda: random_problem(0, 60, 15, load=5.0),
     # The dual iteration's box QPs of a dense P.
     "dense definite P": lambda: random_problem(0, 30, 8, dense_P=True, load=5.0),
     # The dual iteration with a sparse Schur complement.
@@ -87,6 +90,35 @@ def test_a_long_solve_stops_near_its_limit():
     elapsed = time.perf_counter() - start
     assert sol.extras["status"] == "time_limit" and not sol.found
     assert elapsed < 30.0
+
+
+def test_an_accepted_answer_outlives_the_deadline(monkeypatch):
+    # The augmented Lagrangian keeps an answer within tol and looks on for a
+    # better one (EXACT = -1: always); a deadline then returns it.
+    monkeypatch.setattr(_alm, "EXACT", -1.0)
+    within_tol = []
+    residual = _alm.partition_residual
+
+    def recorded(*args, **kwargs):
+        res = residual(*args, **kwargs)
+        within_tol.append(res <= 1e-12)
+        return res
+
+    monkeypatch.setattr(_alm, "partition_residual", recorded)
+    monkeypatch.setattr(_deadline, "passed", lambda: any(within_tol))
+    sol = solve(PATHS["augmented Lagrangian"]())
+    assert any(within_tol)
+    assert sol.found and sol.extras["status"] == "optimal"
+    assert "alm" in sol.extras["safeguards"]
+
+
+def test_no_limit_and_huge_limits():
+    problem = PATHS["proximal loop"]()
+    assert solve(problem, time_limit=None).found
+    with pytest.raises(qpsolvers.ParamError, match="time_limit must be within float range"):
+        solve(problem, time_limit=10**400)
+    with pytest.raises(qpsolvers.ParamError, match="max_iter must be within float range"):
+        solve(problem, max_iter=10**400)
 
 
 def test_partition_solver_passes_the_limit_on():
