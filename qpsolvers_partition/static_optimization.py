@@ -328,6 +328,10 @@ class MotionResult:
         return "\n".join(lines)
 
 
+def _frame_list(frames) -> str:
+    return ", ".join(str(i) for i in frames[:10]) + (" ..." if len(frames) > 10 else "")
+
+
 def _infeasible_message(result: MotionResult, bad: np.ndarray) -> str:
     statuses = sorted(set(result.status[i] for i in bad))
     joints: dict[str, int] = {}
@@ -335,18 +339,28 @@ def _infeasible_message(result: MotionResult, bad: np.ndarray) -> str:
         for name in result.implicated.get(int(i), []):
             joints[name] = joints.get(name, 0) + 1
     top = sorted(joints, key=lambda k: -joints[k])[:8]
-    frames = ", ".join(str(i) for i in bad[:10]) + (" ..." if bad.size > 10 else "")
     msg = (
         f"{bad.size}/{len(result.found)} frames have no solution ({', '.join(statuses)}): "
-        f"frames {frames}. "
+        f"frames {_frame_list(bad)}. "
     )
     if top:
         msg += f"Joints implicated (Farkas certificate): {', '.join(top)}. "
-    return msg + (
-        "The muscles cannot produce these torques within the activation bounds. Remedies: "
-        "reserve actuators (reserves=True, or a list of joints) to see which joints need "
-        "how much, or exclude the joints from the rows (their torques become residuals)."
-    )
+    proven = [i for i in bad if result.status[i] == "primal_infeasible"]
+    # time_limit, max_iter, stalled: no answer, but no proof that none exists.
+    unproven = [i for i in bad if result.status[i] != "primal_infeasible"]
+    if proven:
+        msg += (
+            "The muscles cannot produce these torques within the activation bounds. Remedies: "
+            "reserve actuators (reserves=True, or a list of joints) to see which joints need "
+            "how much, or exclude the joints from the rows (their torques become residuals)."
+        )
+    if unproven:
+        msg += (
+            f"{' ' if proven else ''}Frames {_frame_list(unproven)} ended without an answer "
+            "and without a proof that none exists: a larger time_limit or max_iter, or "
+            "another solver, may find one."
+        )
+    return msg
 
 
 def solve_motion(

@@ -161,3 +161,13 @@ def test_input_checks():
     with pytest.raises(ValueError, match="3-D"):
         solve_motion(R[0], F0, tau[0])
     assert implicated_rows(np.zeros(3)).size == 0
+
+
+def test_frames_out_of_time_are_not_called_infeasible():
+    R, F0, flv, passive, tau = overloaded_motion()
+    with pytest.warns(InfeasibleFramesWarning, match="without a proof") as record:
+        res = solve_motion(R, F0, tau, flv=flv, passive_forces=passive, time_limit=1e-12)
+    assert set(res.status) == {"time_limit"}
+    message = str(record[0].message)
+    assert "8/8 frames have no solution (time_limit)" in message
+    assert "cannot produce" not in message
