@@ -132,7 +132,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--time-limit",
         type=float,
-        help="native per-solve time limit in s (osqp, clarabel, highs, daqp)",
+        help="native per-solve time limit in s (partition, osqp, clarabel, highs, daqp)",
     )
     run.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output directory")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")

@@ -129,6 +129,7 @@ INTERIOR_POINT = ("clarabel", "piqp")
 # an in-process run cannot otherwise stop a solver, and proxqp, piqp and
 # quadprog have no such setting. Documented on the same pages as SETTINGS.
 TIME_LIMIT_KEYS = {
+    "partition": "time_limit",
     "osqp": "time_limit",
     "clarabel": "time_limit",
     "highs": "time_limit",

@@ -562,7 +562,8 @@ def newton_loop(
 
     ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
     tolerance of the caller's rows. Past ``deadline`` (a ``time.perf_counter``
-    value; infinite: none), checked before each step, the loop stops. A must have rows (m > 0: LAPACK's
+    value; infinite: none), checked after each step's convergence test, the
+    loop stops. A must have rows (m > 0: LAPACK's
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
@@ -643,13 +644,6 @@ def newton_loop(
             _factor_shifted(S, L, prox_start * _scale_of(S))
         _solve(L, g, step)
         while k <= max_steps:
-            if deadline < INFINITY:
-                # A step costs m^2 to m^3: seconds at m = 2000 (a review).
-                with gil:
-                    late = perf_counter() > deadline
-                if late:
-                    stop = 6
-                    break
             # asc: ascent where the step starts; s0 = d'asc there.
             s0 = _dot(step, asc)
             unit = True
@@ -659,6 +653,14 @@ def newton_loop(
             if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
                 converged = True
                 break
+            if deadline < INFINITY:
+                # After the convergence test, which the step already paid for.
+                # The next step costs m^2 to m^3: seconds at m = 2000 (a review).
+                with gil:
+                    late = perf_counter() > deadline
+                if late:
+                    stop = 6
+                    break
             new_obj = new_value - _penalty(y_new, anchor, mu)
             s1 = _slope(step, g, y_new, anchor, mu)
             if first or (s1 >= 0.0 and s1 <= linear * s0):

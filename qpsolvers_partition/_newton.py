@@ -185,7 +185,6 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
         return Handoff(y, 0, [])
     value = s0 = None
     for k in range(1, max_steps + 1):
-        _deadline.check()
         y_new = y + step
         c = q + A.T @ y_new
         u = -c * inv_p
@@ -201,6 +200,7 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
                 return Converged(
                     y_new, x, partition, g, abs_Ax, c - q, residual, k, dual.row_scale, []
                 )
+        _deadline.check()  # after the convergence test: a converged step is returned
         new_value = 0.5 * float(x @ (p * x)) + float(c @ x) - float(y_new @ b)
         s0 = float(step @ g0)
         s1 = float(step @ g)

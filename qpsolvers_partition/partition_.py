@@ -91,10 +91,11 @@ def partition_solve_problem(
         Solution with ``x``, ``y``, ``z``, ``z_box``, ``obj``, ``found`` and
         ``extras``: ``status`` (``optimal``, ``primal_infeasible``,
         ``dual_infeasible``, ``max_iter``, ``stalled``, ``time_limit`` or
-        ``nonconvex``), ``iterations`` (0 after a time limit),
-        ``active_set``, ``kkt`` (absolute and relative residuals),
-        ``safeguards``, ``proximal_iterations`` and ``rho`` (singular P or
-        G only) and, when infeasible, ``certificate``: a vector ``w`` with
+        ``nonconvex``), ``iterations`` (Newton steps after the first; 0
+        after a time limit), ``safeguards``, when found ``active_set`` and
+        ``kkt`` (absolute and relative residuals), ``proximal_iterations``
+        and ``rho`` (semidefinite or weakly nonconvex P, or G; not after a
+        time limit) and, when infeasible, ``certificate``: a vector ``w`` with
         ``min_{lb<=x<=ub} w'Ax > w'b``, or when unbounded a direction ``d``
         with ``Pd = 0, Ad = 0, q'd < 0`` (or, for a weakly nonconvex P,
         ``d'Pd < 0, Ad = 0``) that no bound stops; ``convexification`` for
@@ -105,7 +106,8 @@ def partition_solve_problem(
     ValueError
         For invalid input, naming the argument.
     qpsolvers.ParamError
-        For an unknown setting.
+        For an unknown setting, a setting of the wrong type or range, or an
+        ``active_set`` that is not a ``qpsolvers.ActiveSet``.
     qpsolvers.ProblemError
         When only one of ``A``, ``b`` (or ``G``, ``h``) is given.
     """

@@ -3,10 +3,11 @@
 Consecutive frames of a motion have nearly the same fixed set. Seeding each
 solve with the previous frame's active set makes the first Newton step the
 exact KKT solution whenever that set is still right, so a warm frame usually
-takes a single iteration. The object also keeps the analysis of the last P
-it validated, so the O(n^2) scan of a dense P is paid once per motion, not
-once per frame, as long as the frames share the same P object (a new P
-object is validated again; do not modify P in place between frames).
+takes a single Newton step (``extras["iterations"]`` 0). The object also
+keeps the analysis of the last P it validated, so the O(n^2) scan of a dense
+P is paid once per motion, not once per frame, as long as the frames share
+the same P object and have no G (a new P object is validated again; do not
+modify P in place between frames).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class PartitionSolver:
 
     def __init__(self, warm_start: bool = True, **settings):
         self.warm_start = warm_start
+        self.verbose = bool(settings.pop("verbose", False))
         self.active_set: qpsolvers.ActiveSet | None = settings.pop("active_set", None)
         self.settings = settings
         self._shape: tuple | None = None
@@ -69,7 +71,13 @@ class PartitionSolver:
             # are checked against this frame's in solve_with_curvature.
             active_set = _within(active_set, problem)
         solution, self._curvature = solve_with_curvature(
-            problem, None, False, self._curvature, fixed, active_set=active_set, **self.settings
+            problem,
+            None,
+            self.verbose,
+            self._curvature,
+            fixed,
+            active_set=active_set,
+            **self.settings,
         )
         if solution.found:
             self.active_set = solution.extras["active_set"]

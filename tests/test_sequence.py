@@ -122,3 +122,11 @@ def test_an_active_set_setting_is_validated_as_in_solve_problem():
     unbounded = qpsolvers.Problem(np.eye(4), -np.ones(4))
     with pytest.raises(ValueError, match="infinite"):
         PartitionSolver(active_set=qpsolvers.ActiveSet(lb_indices=[0])).solve(unbounded)
+
+
+def test_verbose_is_a_setting_like_any_other(capsys):
+    # PartitionSolver(verbose=True) raised TypeError (verbose passed twice).
+    first, second = motion(2, n_muscles=60, n_joints=6)
+    solver = PartitionSolver(verbose=True)
+    assert solver.solve(first).found and solver.solve(second).found
+    assert "partition it" in capsys.readouterr().out
