@@ -149,8 +149,12 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
                 return None
             newton += steps
             # Semismooth Newton that does not converge (LP-like rows of P, steps
-            # that cross one bound at a time) is better left to the fallback.
-            unconverged = unconverged + 1 if steps == limit else 0
+            # that cross one bound at a time) is better left to the fallback,
+            # unless the last outer step still halved the residual: CVXQP3_M
+            # (300 steps at 2.9e-5, the residual falling tenfold an outer step)
+            # then went to the proximal loop and ran past 600 s; going on, it
+            # is polished exactly in 4 s.
+            unconverged = unconverged + 1 if steps == limit and stalls > 0 else 0
             if unconverged >= MAX_UNCONVERGED:
                 break
             rows = A @ x - qp.b

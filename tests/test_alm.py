@@ -310,3 +310,16 @@ def test_far_from_the_solution_only_a_repeated_partition_is_polished(monkeypatch
             assert repeated == (key == previous)
         previous = key
     assert any(res > _alm.POLISH_EARLY for res, _, _ in calls)
+
+
+def test_unconverged_newton_goes_on_while_the_residual_falls():
+    # CVXQP3_M: the inner Newton solve hits its cap (300 steps) at a residual
+    # of 2.9e-5 that still fell tenfold an outer step. Leaving it to the
+    # proximal loop there ran past 600 s; going on, the augmented Lagrangian
+    # is polished exactly in 3-4 s. The limit bounds the old behaviour.
+    (bp,) = maros.load(max_n=100_000, names={"CVXQP3_M"})
+    sol = qpsolvers.solve_problem(bp.problem, solver="partition", time_limit=120)
+    assert sol.found and sol.extras["safeguards"] == ["alm", "exact_polish"]
+    kkt = sol.extras["kkt"]
+    relative = ("primal_residual_rel", "dual_residual_rel", "duality_gap_rel")
+    assert max(kkt[key] for key in relative) <= 1e-12

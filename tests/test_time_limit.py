@@ -82,11 +82,11 @@ def test_the_limit_ends_with_its_solve():
 
 
 def test_a_long_solve_stops_near_its_limit():
-    # CVXQP3_M runs for more than 600 s without a limit (measured, session 11);
-    # each check comes within a step (up to 2 s a step here).
-    (bench,) = maros.load(max_n=100_000, names={"CVXQP3_M"})
+    # QSCSD8 takes about 2 s through the augmented Lagrangian and its
+    # crossover; with a 0.1 s limit it stopped after 0.27 s (session 11).
+    (bench,) = maros.load(max_n=100_000, names={"QSCSD8"})
     start = time.perf_counter()
-    sol = solve(bench.problem, time_limit=1.0)
+    sol = solve(bench.problem, time_limit=0.1)
     elapsed = time.perf_counter() - start
     assert sol.extras["status"] == "time_limit" and not sol.found
     assert elapsed < 30.0
