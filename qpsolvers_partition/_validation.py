@@ -272,8 +272,15 @@ def _singular_dense(P: np.ndarray) -> tuple[bool, float]:
     eigenvalues: those of the other rows decide. LP-like problems are mostly
     such rows: QSCSD8's eigenvalues took 2.1 s for n = 2750, its 140 curved
     variables take milliseconds.
+
+    Where the Cholesky of P fails (P singular to rounding) but that of
+    P + SINGULAR_TOL max_i P_ii I succeeds, no eigenvalue is below
+    -SINGULAR_TOL times the largest: P is semidefinite, the eigenvalues'
+    verdict, at the price of a Cholesky. CVXQP1-3_M (n = 1000, no zero rows):
+    0.13-0.14 s of eigenvalues against 0.02-0.03 s, most of the analysis.
     """
     factor, info = lapack.dpotrf(P, lower=1)
+    cholesky_failed = info > 0
     if info == 0:
         anorm = np.abs(P).sum(axis=0).max()
         rcond, info = lapack.dpocon(factor, anorm, uplo="L")
@@ -283,7 +290,18 @@ def _singular_dense(P: np.ndarray) -> tuple[bool, float]:
     if zero.any():
         curved = np.flatnonzero(~zero)
         return True, _definiteness(np.linalg.eigvalsh(P[np.ix_(curved, curved)]))[1]
+    if cholesky_failed and _definite_when_shifted(P, SINGULAR_TOL):
+        return True, 0.0
     return _definiteness(np.linalg.eigvalsh(P))
+
+
+def _definite_when_shifted(P: np.ndarray, relative: float) -> bool:
+    """Whether P + relative max_i P_ii I has a Cholesky factor (max_i P_ii <= lambda_max)."""
+    shift = relative * float(P.diagonal().max(initial=0.0))
+    if not shift > 0.0:
+        return False
+    _, info = lapack.dpotrf(P + shift * np.eye(P.shape[0]), lower=1)
+    return info == 0
 
 
 def normalize(

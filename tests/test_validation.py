@@ -101,6 +101,30 @@ def test_semidefinite_P_with_zero_rows():
         solve(qpsolvers.Problem(P, np.zeros(3)))
 
 
+def test_semidefinite_P_without_zero_rows_needs_no_eigenvalues(monkeypatch):
+    # A shifted Cholesky decides a rank-deficient P; eigenvalues only when it
+    # fails: a weakly nonconvex P (-1e-7 of the largest) is still measured.
+    from qpsolvers_partition import _validation
+
+    rng = np.random.default_rng(0)
+    M = rng.standard_normal((30, 12))
+    semidefinite = M @ M.T
+    calls = []
+    eigvalsh = np.linalg.eigvalsh
+
+    def counted(P):
+        calls.append(P.shape)
+        return eigvalsh(P)
+
+    monkeypatch.setattr(_validation.np.linalg, "eigvalsh", counted)
+    assert _validation._singular_dense(semidefinite) == (True, 0.0)
+    assert calls == []
+    Q, _ = np.linalg.qr(rng.standard_normal((30, 30)))
+    weak = Q @ np.diag(np.r_[-1e-7, np.linspace(0.5, 1.0, 29)]) @ Q.T
+    singular, nonconvexity = _validation._singular_dense((weak + weak.T) / 2)
+    assert calls and not singular and nonconvexity == pytest.approx(1e-7, rel=1e-3)
+
+
 def test_singular_P_is_solved():
     sol = run(P=np.diag([1.0, 0.0, 1.0, 1.0]))
     assert sol.found, sol.extras
