@@ -15,6 +15,7 @@ from qpsolvers import ParamError, ProblemError
 from scipy.linalg import lapack
 
 from ._inequalities import Inequalities, lift_curvature, lift_matrix
+from ._kkt import cholesky
 from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._sparse_curvature import definite_part
 
@@ -298,10 +299,7 @@ def _singular_dense(P: np.ndarray) -> tuple[bool, float]:
 def _definite_when_shifted(P: np.ndarray, relative: float) -> bool:
     """Whether P + relative max_i P_ii I has a Cholesky factor (max_i P_ii <= lambda_max)."""
     shift = relative * float(P.diagonal().max(initial=0.0))
-    if not shift > 0.0:
-        return False
-    _, info = lapack.dpotrf(P + shift * np.eye(P.shape[0]), lower=1)
-    return info == 0
+    return shift > 0.0 and cholesky(P + shift * np.eye(P.shape[0])) is not None
 
 
 def normalize(
