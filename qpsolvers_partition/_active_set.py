@@ -547,8 +547,8 @@ def solve_dual(
             ).all()
         )
         if rows_met:
-            x, y, part, res = crossed
-            safeguards = sorted(set(safeguards) | {"crossover"})
+            x, y, part, res, labels = crossed
+            safeguards = sorted(set(safeguards) | set(labels))
             return Result("optimal", x, y, k, part, safeguards, residual=res)
         return _result("stalled", dual, it, k, safeguards, residual=res)
     return _result("max_iter", dual, it, k, safeguards, residual=res)

@@ -182,7 +182,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
                 polished = polish(original, x_orig, candidate, y_orig)
                 if polished is not None:
                     pres = partition_residual(original, *polished, candidate)
-                    found.append((pres, *polished, candidate, "exact_polish"))
+                    found.append((pres, *polished, candidate, ("exact_polish",)))
             # Several bounds away from an exact partition (degenerate faces), a
             # few active-set steps on the original problem finish the job.
             exact = any(f[0] <= settings.tol for f in found)
@@ -190,7 +190,7 @@ def solve_alm(qp, settings: Settings, x0: np.ndarray) -> Result | None:
                 crossings += 1
                 crossed = crossover(original, x_orig, candidates[-1], y_orig, settings.tol)
                 if crossed is not None:
-                    found.append((crossed[3], *crossed[:3], "crossover"))
+                    found.append((crossed[3], *crossed[:3], crossed[4]))
             for pres, px, py, candidate, how in found:
                 if pres <= settings.tol and (accepted is None or pres < accepted[0]):
                     deadline = k + EXTRA_ITERATIONS if accepted is None else deadline
@@ -241,7 +241,7 @@ def _last_crossover(qp, closest: tuple, crossings: int, tol: float) -> tuple | N
     crossed = crossover(qp, x, part, y, tol)
     if crossed is None:
         return None
-    return (crossed[3], *crossed[:3], "crossover")
+    return (crossed[3], *crossed[:3], crossed[4])
 
 
 # Largest density of a dense-stored P that the polish and crossover get as sparse.
@@ -267,7 +267,7 @@ def _same(a: Partition, b: Partition) -> bool:
 
 def _found(accepted: tuple, newton: int) -> Result:
     pres, x, y, part, how = accepted
-    return Result("optimal", x, y, newton, part, ["alm", how], residual=pres)
+    return Result("optimal", x, y, newton, part, ["alm", *how], residual=pres)
 
 
 def _minimise(qp, system, x, y, z, sigma, tau, rho, inner_tol, limit: int):

@@ -16,6 +16,7 @@ from . import _deadline
 from ._box import Partition, blocked_step
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
+from ._primal import primal_repair
 from ._residuals import kkt_point, partition_residual, wrong_sign
 from ._validation import BoxQP
 
@@ -26,6 +27,24 @@ WEAKEST_FREES = 3
 
 
 def crossover(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
+) -> tuple | None:
+    """Exact KKT point from a partition a few bounds away: (x, y, partition, residual) or None.
+
+    Primal-dual active-set steps (:func:`primal_dual_steps`), then, when
+    they fail, primal active-set steps from a feasible point near x
+    (``_primal.primal_repair``: a diagonal P and a dense A only). The
+    answer is ``(x, y, partition, residual, safeguards)``, the last
+    ``("crossover",)`` or ``("crossover", "primal_repair")``.
+    """
+    crossed = primal_dual_steps(qp, x, part, y, tol)
+    if crossed is not None:
+        return (*crossed, ("crossover",))
+    repaired = primal_repair(qp, x, part, y, tol)
+    return None if repaired is None else (*repaired, ("crossover", "primal_repair"))
+
+
+def primal_dual_steps(
     qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
 ) -> tuple | None:
     """Exact KKT point from a partition a few bounds away: (x, y, partition, residual) or None.

@@ -205,7 +205,7 @@ def test_crossover_reaches_the_exact_partition_from_a_few_bounds_away():
         found = crossover(qp, exact.x, start, exact.y, 1e-12)
         if found is None:
             continue
-        x, y, part, residual = found
+        x, y, part, residual, _ = found
         assert residual <= 1e-12
         assert np.abs(x - exact.x).max() <= 1e-7
         reached += 1

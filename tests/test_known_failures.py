@@ -15,6 +15,8 @@ import pytest
 import qpsolvers
 from problems import PEERS, qpsolvers_kkt_rel, random_problem, solve
 
+from qpsolvers_partition import partition_
+
 
 def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Problem:
     """A diagonal P with entries 10^-e, 1 and 10^e (cond(P) = 10^2e), n = 40, m = 6.
@@ -43,13 +45,15 @@ def test_wide_curvature_range_solves():
     assert solve(wide_curvature_problem(9)).found
 
 
-@pytest.mark.parametrize("seed", [2, 36, 55])
-def test_wide_curvature_solved_by_the_last_resort(seed):
-    # The dual iteration ends max_iter on these (seed 8, stalled until it
+@pytest.mark.parametrize("seed, safeguard", [(2, "alm"), (36, "alm"), (55, "crossover")])
+def test_wide_curvature_solved_by_a_fallback(seed, safeguard):
+    # The dual iteration ends max_iter on 2 and 36 (seed 8, stalled until it
     # went on after its first stalls, is now solved by the iteration itself).
+    # It stalls on 55, where the augmented Lagrangian solved it until the
+    # crossover's primal repair did (session 12).
     problem = wide_curvature_problem(seed)
     sol = solve(problem)
-    assert sol.found and "alm" in sol.extras["safeguards"]
+    assert sol.found and safeguard in sol.extras["safeguards"]
     assert qpsolvers_kkt_rel(sol) <= 1e-9
     if "daqp" in qpsolvers.available_solvers:
         peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
@@ -59,12 +63,20 @@ def test_wide_curvature_solved_by_the_last_resort(seed):
         assert abs(objective - peer_objective) <= 1e-9 * max(1.0, abs(peer_objective))
 
 
-@pytest.mark.parametrize("seed, status", [(2, "max_iter"), (55, "stalled")])
-def test_a_lowered_max_iter_is_a_budget(seed, status):
+@pytest.mark.parametrize("seed", [2, 55])
+def test_a_lowered_max_iter_is_a_budget(seed, monkeypatch):
     # Below its default, max_iter is the caller's budget: no last resort,
-    # whether the dual iteration runs out (seed 2) or stalls before (seed 55).
+    # whether the dual iteration runs out (seed 2) or stalls before (seed
+    # 55, which the stalled iteration's crossover solves since session 12).
+    def last_resort(*args):
+        raise AssertionError("the augmented Lagrangian ran")
+
+    monkeypatch.setattr(partition_, "solve_alm", last_resort)
     sol = solve(wide_curvature_problem(seed), max_iter=150)
-    assert not sol.found and sol.extras["status"] == status
+    if seed == 2:
+        assert not sol.found and sol.extras["status"] == "max_iter"
+    else:
+        assert sol.found and "crossover" in sol.extras["safeguards"]
 
 
 def test_max_iter_of_200_keeps_the_last_resort():

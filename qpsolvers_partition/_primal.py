@@ -1,0 +1,134 @@
+"""Primal active-set steps from a feasible point: the crossover's last repair.
+
+Muscle problems whose torques lie within 1e-6 of what the box allows have
+solutions with exactly m free variables, some of them 1e-7 from a bound
+with a multiplier of 0. With curvatures from 1e-3 to 1e3, the dual point
+of such a solution lies within 1e-12 of the kinks of the dual function:
+below the rounding of y, so that the dual iteration, the augmented
+Lagrangian and the crossover's primal-dual steps all end a few bounds
+from the exact partition, on partitions without a solution (too few free
+variables for the rows). From a feasible point, the classical primal
+active-set method needs no dual accuracy: each step solves the equality
+problem on the partition and goes towards it up to the first bound, or,
+at its solution, frees the one bound whose multiplier has the most wrong
+sign. The objective decreases at every step, and each answer is checked
+on the original problem.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from . import _deadline
+from ._box import Partition, blocked_step
+from ._kkt import clip_to_box
+from ._polish import solve_on_partition
+from ._residuals import kkt_point, partition_residual, wrong_sign
+from ._validation import BoxQP
+
+# The largest problems repaired (each step an exact solve on a partition,
+# a dense A of m x n), and the steps per repair.
+PRIMAL_MAX_ROWS = 500
+PRIMAL_MAX_ENTRIES = 2_000_000
+PRIMAL_STEPS = 1000
+# A multiplier on the wrong side of 0 by less than this, against the terms
+# of its stationarity row, is rounding.
+SIGN_ROUNDING = 1e-13
+# Rows met by the feasible point: residual against the rows' largest term.
+ROWS_MET = 1e-12
+
+
+def primal_repair(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
+) -> tuple | None:
+    """Exact KKT point by primal active-set steps from a feasible point near x, or None.
+
+    ``(x, y, partition, residual)`` with the residual within ``tol``. Only
+    for a diagonal P and a dense A up to ``PRIMAL_MAX_ROWS`` rows and
+    ``PRIMAL_MAX_ENTRIES`` entries.
+    """
+    A = qp.A
+    if qp.diag is None or not isinstance(A, np.ndarray) or not 0 < qp.m <= PRIMAL_MAX_ROWS:
+        return None
+    if A.size > PRIMAL_MAX_ENTRIES:
+        return None
+    start = feasible_point(qp, x, part)
+    if start is None:
+        return None
+    return primal_active_set(qp, *start, y, tol)
+
+
+def feasible_point(qp: BoxQP, x: np.ndarray, part: Partition) -> tuple | None:
+    """A point of the box with A x = b near x, and its partition, or None.
+
+    x with its fixed variables at their bounds, moved by bounded least
+    squares (BVLS) to meet the rows; None when the rows are not met to
+    ``ROWS_MET`` (no feasible point found).
+    """
+    x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, np.clip(x, qp.lb, qp.ub)))
+    r = qp.b - qp.A @ x
+    if not _rows_met(qp, x, r):
+        movable = np.flatnonzero(qp.lb < qp.ub)
+        if movable.size == 0:
+            return None
+        step = lsq_linear(
+            qp.A[:, movable],
+            r,
+            bounds=(qp.lb[movable] - x[movable], qp.ub[movable] - x[movable]),
+            method="bvls",
+            tol=1e-14,
+        )
+        x = x.copy()
+        x[movable] = np.clip(x[movable] + step.x, qp.lb[movable], qp.ub[movable])
+        if not _rows_met(qp, x, qp.b - qp.A @ x):
+            return None
+    lower = x <= qp.lb
+    return x, Partition(lower, (x >= qp.ub) & ~lower)
+
+
+def primal_active_set(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
+) -> tuple | None:
+    """Primal active-set steps from a feasible x whose fixed variables are at their bounds.
+
+    Returns ``(x, y, partition, residual)`` when a stationary point's
+    residual meets ``tol``; None when a solve fails, a partition repeats,
+    or after ``PRIMAL_STEPS``.
+    """
+    seen = set()
+    for _ in range(PRIMAL_STEPS):
+        _deadline.check()
+        solved = solve_on_partition(qp, x, part, y)
+        if solved is None:
+            return None
+        target, y = solved
+        inside = clip_to_box(target, qp.lb, qp.ub)
+        if inside is None:
+            _, x, part = blocked_step(x, target, part, qp.lb, qp.ub)
+            continue
+        x = inside
+        z_box, _ = kkt_point(qp, x, y, ~part.free)
+        wrong = wrong_sign(qp, part, z_box) / _stationarity_terms(qp, x, y)
+        j = int(np.argmax(wrong))
+        if wrong[j] <= SIGN_ROUNDING:
+            res = partition_residual(qp, x, y, part)
+            return (x, y, part, res) if res <= tol else None
+        key = (part.lower.tobytes(), part.upper.tobytes())
+        if key in seen:
+            return None
+        seen.add(key)
+        lower, upper = part.lower.copy(), part.upper.copy()
+        lower[j] = upper[j] = False
+        part = Partition(lower, upper)
+    return None
+
+
+def _stationarity_terms(qp: BoxQP, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """|p_j x_j| + |q_j| + |a_j'y| for each variable (never 0)."""
+    return np.abs(qp.diag * x) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
+
+
+def _rows_met(qp: BoxQP, x: np.ndarray, r: np.ndarray) -> bool:
+    size = max(1.0, float((np.abs(qp.A) @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
+    return float(np.abs(r).max(initial=0.0)) <= ROWS_MET * size

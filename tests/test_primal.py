@@ -1,0 +1,76 @@
+"""The crossover's last repair: primal active-set steps from a feasible point (``_primal``)."""
+
+import numpy as np
+import pytest
+import qpsolvers
+from problems import PEERS, edge_load_problem, qpsolvers_kkt_rel, random_problem, solve
+
+from qpsolvers_partition import _crossover, _primal
+from qpsolvers_partition._box import Partition
+from qpsolvers_partition._validation import normalize
+
+
+def _partition(n: int, lower=(), upper=()) -> Partition:
+    lo, up = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    lo[list(lower)], up[list(upper)] = True, True
+    return Partition(lo, up)
+
+
+@pytest.mark.parametrize("seed", [12, 161])
+def test_edge_of_capacity_three_bounds_from_the_exact_partition(seed):
+    # Solutions with exactly m free variables, some 1e-7 from a bound with
+    # z = 0: the dual iteration, the augmented Lagrangian and the
+    # primal-dual steps all ended three bounds or more from the exact
+    # partition, without a solution on it ("stalled" until session 12).
+    problem = edge_load_problem(seed)
+    sol = solve(problem)
+    assert sol.found and {"crossover", "primal_repair"} <= set(sol.extras["safeguards"])
+    assert qpsolvers_kkt_rel(sol) <= 1e-11
+    peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+    assert peer.found
+    peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+    assert abs(sol.obj - peer_obj) <= 1e-9 * abs(peer_obj)
+
+
+def test_the_repair_is_what_solves_them(monkeypatch):
+    monkeypatch.setattr(_crossover, "primal_repair", lambda *args: None)
+    sol = solve(edge_load_problem(12))
+    assert not sol.found and sol.extras["status"] == "stalled"
+
+
+def test_primal_steps_from_a_feasible_point_reach_the_optimum():
+    problem = random_problem(3, 30, 8, load=5.0)
+    qp = normalize(*problem.unpack())
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found
+    # A feasible point far from the solution: the feasible point of the
+    # generator's draw, every variable free.
+    start = _primal.feasible_point(qp, np.clip(np.zeros(30), qp.lb, qp.ub), _partition(30))
+    assert start is not None
+    x0, part0 = start
+    assert np.abs(qp.A @ x0 - qp.b).max() <= 1e-10 and (x0 >= qp.lb).all() and (x0 <= qp.ub).all()
+    found = _primal.primal_active_set(qp, x0, part0, np.zeros(8), 1e-12)
+    assert found is not None
+    x, _, _, res = found
+    assert res <= 1e-12
+    assert np.abs(x - reference.x).max() <= 1e-8
+
+
+def test_rows_no_box_point_meets_give_no_feasible_point():
+    # x1 + x2 = 3 with both in [0, 1].
+    qp = normalize(
+        np.eye(2), np.zeros(2), A=np.ones((1, 2)), b=np.array([3.0]), lb=np.zeros(2), ub=np.ones(2)
+    )
+    assert _primal.feasible_point(qp, np.zeros(2), _partition(2)) is None
+    assert _primal.primal_repair(qp, np.zeros(2), _partition(2), np.zeros(1), 1e-12) is None
+
+
+def test_pinned_variables_stay_pinned():
+    # lb = ub on variable 0: the least-squares move leaves it where it is.
+    lb, ub = np.array([0.5, 0.0, 0.0]), np.array([0.5, 1.0, 1.0])
+    qp = normalize(np.eye(3), np.ones(3), A=np.ones((1, 3)), b=np.array([1.5]), lb=lb, ub=ub)
+    x, part = _primal.feasible_point(qp, np.array([0.5, 0.0, 0.0]), _partition(3, lower=[0, 1, 2]))
+    assert x[0] == 0.5 and abs(x.sum() - 1.5) <= 1e-14
+    found = _primal.primal_active_set(qp, x, part, np.zeros(1), 1e-12)
+    assert found is not None
+    np.testing.assert_allclose(found[0], [0.5, 0.5, 0.5], atol=1e-14)
