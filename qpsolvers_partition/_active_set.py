@@ -537,7 +537,9 @@ def solve_dual(
         crossed = None
         if cross_over:
             y_orig = it.y * dual.row_scale
-            crossed = crossover(dual.qp, it.point.x, it.point.partition, y_orig, settings.tol)
+            crossed = crossover(
+                dual.qp, it.point.x, it.point.partition, y_orig, settings.tol, repair=True
+            )
         # The crossover accepts a normwise residual: the rows must also meet
         # this iteration's own test, each against its own terms.
         rows_met = (

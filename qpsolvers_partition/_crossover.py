@@ -27,20 +27,22 @@ WEAKEST_FREES = 3
 
 
 def crossover(
-    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float, repair: bool = False
 ) -> tuple | None:
     """Exact KKT point from a partition a few bounds away: (x, y, partition, residual) or None.
 
     Primal-dual active-set steps (:func:`primal_dual_steps`), then, when
-    they fail, primal active-set steps from a feasible point near x
-    (``_primal.primal_repair``: a diagonal P and a dense A only). The
-    answer is ``(x, y, partition, residual, safeguards)``, the last
-    ``("crossover",)`` or ``("crossover", "primal_repair")``.
+    they fail and ``repair`` is set, primal active-set steps from a
+    feasible point near x (``_primal.primal_repair``: a diagonal P and a
+    small dense A only; seconds at most, so once a dual iteration, not at
+    each of the augmented Lagrangian's crossovers). The answer is ``(x, y,
+    partition, residual, safeguards)``, the last ``("crossover",)`` or
+    ``("crossover", "primal_repair")``.
     """
     crossed = primal_dual_steps(qp, x, part, y, tol)
     if crossed is not None:
         return (*crossed, ("crossover",))
-    repaired = primal_repair(qp, x, part, y, tol)
+    repaired = primal_repair(qp, x, part, y, tol) if repair else None
     return None if repaired is None else (*repaired, ("crossover", "primal_repair"))
 
 

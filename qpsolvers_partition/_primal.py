@@ -27,10 +27,13 @@ from ._polish import solve_on_partition
 from ._residuals import kkt_point, partition_residual, wrong_sign
 from ._validation import BoxQP
 
-# The largest problems repaired (each step an exact solve on a partition,
-# a dense A of m x n), and the steps per repair.
-PRIMAL_MAX_ROWS = 500
-PRIMAL_MAX_ENTRIES = 2_000_000
+# The largest problems repaired, and the steps per repair. scipy's BVLS
+# frees a variable at a time, each with a least-squares solve: from a
+# vertex of the box it took 0.2-0.3 s at 60 x 600-900, 0.9 s at 100 x 1500,
+# 7.7 s at 250 x 2000 and 66 s at 500 x 4000. A step is an exact solve on
+# the partition, about 3 ms at 60 x 600.
+PRIMAL_MAX_ROWS = 100
+PRIMAL_MAX_ENTRIES = 200_000
 PRIMAL_STEPS = 1000
 # A multiplier on the wrong side of 0 by less than this, against the terms
 # of its stationarity row, is rounding.

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import qpsolvers
+import scipy.sparse as spa
 from problems import PEERS, edge_load_problem, qpsolvers_kkt_rel, random_problem, solve
 
 from qpsolvers_partition import _crossover, _primal
@@ -74,3 +75,47 @@ def test_pinned_variables_stay_pinned():
     found = _primal.primal_active_set(qp, x, part, np.zeros(1), 1e-12)
     assert found is not None
     np.testing.assert_allclose(found[0], [0.5, 0.5, 0.5], atol=1e-14)
+
+
+def test_only_small_dense_problems_with_a_diagonal_P_are_repaired(monkeypatch):
+    # scipy's BVLS from a vertex of the box took 66 s at 500 x 4000: the
+    # repair is bounded in size, and never tried for a sparse A or dense P.
+    calls = []
+    monkeypatch.setattr(_primal, "feasible_point", lambda *args: calls.append(args))
+    problem = random_problem(0, 30, 8)
+    for P, A in [
+        (problem.P, spa.csr_matrix(problem.A)),
+        (problem.P + 0.1, problem.A),
+        (problem.P, np.vstack([problem.A] * 13)),  # 104 rows
+    ]:
+        qp = normalize(P, problem.q, A=A, b=A @ np.zeros(30), lb=problem.lb, ub=problem.ub)
+        part = _partition(30)
+        assert _primal.primal_repair(qp, np.zeros(30), part, np.zeros(qp.m), 1e-12) is None
+    assert calls == []
+    qp = normalize(*problem.unpack())
+    _primal.primal_repair(qp, np.zeros(30), _partition(30), np.zeros(8), 1e-12)
+    assert len(calls) == 1
+
+
+def test_only_the_dual_iterations_crossover_repairs():
+    # The exact partition of edge seed 12 with its three free variables
+    # nearest a bound fixed there (38 free variables for 41 rows), and no
+    # dual point (y = 0): the primal-dual steps alone fail from it (with
+    # the exact y they succeed). The augmented Lagrangian's crossovers (up
+    # to five a solve) call it so, without the repair.
+    problem = edge_load_problem(12)
+    sol = solve(problem)
+    assert sol.found
+    qp = normalize(*problem.unpack())
+    x = sol.x
+    lower, upper = x <= 0.0, x >= 1.0
+    free = np.flatnonzero(~lower & ~upper)
+    nearest = free[np.argsort(np.minimum(x[free], 1.0 - x[free]))[:3]]
+    lower[nearest[x[nearest] < 0.5]] = True
+    upper[nearest[x[nearest] >= 0.5]] = True
+    part = Partition(lower, upper)
+    y = np.zeros(qp.m)
+    assert _crossover.crossover(qp, x, part, y, 1e-12) is None
+    found = _crossover.crossover(qp, x, part, y, 1e-12, repair=True)
+    assert found is not None and found[4] == ("crossover", "primal_repair")
+    assert np.abs(found[0] - x).max() <= 1e-10
