@@ -3,7 +3,8 @@
 ``python -m comparisons bench [--repeats N] [--frames N] [--quick]``
 
 1. Muscle instances (seed size 508 x 30; MyoSuite full body; OpenSim-sized
-   90 x 17 and MyoSuite legs): median time of ``qpsolvers.solve_problem`` for
+   90 x 17 and MyoSuite legs; full body at capacity: torques 1e-6 to 1e-2
+   of the box inside what the muscles can produce): median time of ``qpsolvers.solve_problem`` for
    partition and each peer at high-accuracy settings, on the same Problem
    objects, solvers taking turns problem by problem. Prints t_peer /
    t_partition (above 1: partition is faster), the geometric mean against the
@@ -65,7 +66,33 @@ def instances() -> dict[str, list[qpsolvers.Problem]]:
         chosen = [i for i in bundled if i["name"].startswith(prefix)]
         if chosen:
             families[label] = [_problem(i["A"], i["T"], i["lb"], i["ub"]) for i in chosen]
+    # Any full-body pose with all 71 rows: the torques are made feasible here.
+    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    if body:
+        families["full body at capacity"] = [
+            at_capacity(i, delta, seed)
+            for seed, i in enumerate(body[:3])
+            for delta in CAPACITY_DISTANCES
+        ]
     return families
+
+
+# How far inside what the muscles can produce the "at capacity" torques lie,
+# as a fraction of the box (maximal efforts: most muscles saturate).
+CAPACITY_DISTANCES = (1e-6, 1e-4, 1e-2)
+
+
+def at_capacity(instance: dict, delta: float, seed: int) -> qpsolvers.Problem:
+    """Torques ``delta`` inside the edge of what the instance's muscles can produce.
+
+    b = A x*, x* = (1 - delta) v + delta u, with v the vertex of the box that
+    maximises w'Ax for a random w and u a random point of the box.
+    """
+    rng = np.random.default_rng(seed)
+    A, lb, ub = instance["A"], instance["lb"], instance["ub"]
+    vertex = np.where(A.T @ rng.standard_normal(A.shape[0]) > 0.0, ub, lb)
+    x_star = (1.0 - delta) * vertex + delta * rng.uniform(lb, ub)
+    return _problem(A, A @ x_star, lb, ub)
 
 
 def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:

@@ -439,6 +439,19 @@ def solve_dual(
     if lean is not None and lean.mu > 0.0:  # the lean loop's proximal term goes on
         prox = Proximal(lean.mu, lean.anchor)
         it = _reweigh(it, prox)
+    if lean is not None and lean.reason == _newton.ROUNDING_ON_ONE_PIECE:
+        # The lean steps ended on one quadratic piece with a residual left:
+        # rounding, which the polish removes. The stall test below needs
+        # three flat steps whose residual does not halve, and the rounding
+        # noise of the residual kept resetting it: full-body muscle problems
+        # at the edge of capacity (71 x 416) then took 10-26 more steps,
+        # 1 ms each, on the exact partition.
+        polished = _polish(dual, it, settings)
+        if polished is not None:
+            safeguards.append("augmented_polish")
+            tol = dual.row_tolerance(polished.point.x, settings)
+            res = float((np.abs(polished.g) / tol).max()) if m else 0.0
+            return _result("optimal", dual, polished, steps - 1, safeguards, residual=res)
     previous = None
     stalls, stalled = 0, 0
     allowed_stalls = STALLS if cross_over else 1

@@ -55,7 +55,13 @@ PROX_SOLVED = 0.1
 CERTIFICATE_MARGIN = 1e-9
 # Steps before the globalised iteration takes over (a lean step never cycles,
 # it is monotone, but long runs are the globalised iteration's business).
-MAX_STEPS = 50
+# 50 until session 12: full-body muscle problems at capacity (71 x 416) need
+# 50-80, and each step the globalised iteration takes in numpy costs about
+# 1 ms against the kernel's 80 us.
+MAX_STEPS = 500
+# The kernel's reason (``_lean.STOPS``) for a full Newton step that kept its
+# free set and left a residual: rounding, for the polish.
+ROUNDING_ON_ONE_PIECE = "rounding on one piece"
 
 
 @dataclass
@@ -212,7 +218,7 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
         if np.array_equal(new_free, free):
             # Newton's step is exact on one quadratic piece: a residual left is
             # rounding, which the globalised iteration's polish deals with.
-            return Handoff(y_new, k, [])
+            return Handoff(y_new, k, [], reason=ROUNDING_ON_ONE_PIECE)
         y, free, g0, value = y_new, new_free, g, new_value
         step = _newton_direction(schur, free, g)
         if step is None or not float(step @ g) > 0.0:

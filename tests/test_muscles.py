@@ -5,7 +5,10 @@ import pytest
 import qpsolvers
 from problems import PEERS, edge_load_problem, kkt_rel, qpsolvers_kkt_rel, solve
 
+from comparisons.bench import at_capacity
+from comparisons.corpora.myosim import load_bundled
 from comparisons.corpora.synthetic import muscle_problem
+from qpsolvers_partition import COMPILED, _newton
 
 
 def as_problem(mp):
@@ -70,14 +73,15 @@ def test_torques_at_the_edge_of_capacity(seed):
     _assert_piqp_objective(problem, sol.obj)
 
 
-@pytest.mark.parametrize("seed", [31, 71, 104, 110, 116])
+@pytest.mark.parametrize("seed", [31, 71, 110, 167, 170])
 def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     # The dual iteration stalls one bound from the exact partition (44 free
     # variables for 45 rows at seed 104, so no solution on it); the
     # crossover frees single bounds, in three orders, and keeps the exact
     # solve that meets tol (the right one: 20th weakest at seed 104, 18th
     # by the residual at the least-squares point at 71, 29th by the
-    # residual at the point at 116).
+    # residual at the point at 116). Since session 12 the compiled steps go
+    # on to 500, and 104 and 116 end at the exact partition's polish.
     problem = edge_load_problem(seed)
     sol = solve(problem)
     assert sol.found and "crossover" in sol.extras["safeguards"]
@@ -108,3 +112,30 @@ def _assert_piqp_objective(problem, objective: float) -> None:
     assert peer.found
     peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x  # PIQP leaves obj None
     assert abs(objective - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+
+
+@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
+    # A full-body pose (71 x 416) with torques 1e-6 of the box inside what
+    # the muscles can produce: 55 compiled steps end on the exact partition
+    # with a residual of rounding, and the polish follows at once. Until
+    # session 12 the kernel stopped at 50 steps, and the numpy iteration's
+    # stall test, reset by the residual's rounding noise, took 10-26 more.
+    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    problem = at_capacity(body[2], 1e-6, 2)
+    lean = []
+    original = _newton.compiled_steps
+
+    def recording(*args):
+        lean.append(original(*args))
+        return lean[-1]
+
+    monkeypatch.setattr(_newton, "compiled_steps", recording)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (handoff,) = lean
+    assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.steps > 50
+    assert "augmented_polish" in sol.extras["safeguards"]
+    assert sol.extras["iterations"] == handoff.steps - 1
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8

@@ -17,12 +17,15 @@ def _partition(n: int, lower=(), upper=()) -> Partition:
     return Partition(lo, up)
 
 
-@pytest.mark.parametrize("seed", [12, 161])
+@pytest.mark.parametrize("seed", [12, 124])
 def test_edge_of_capacity_three_bounds_from_the_exact_partition(seed):
     # Solutions with exactly m free variables, some 1e-7 from a bound with
     # z = 0: the dual iteration, the augmented Lagrangian and the
     # primal-dual steps all ended three bounds or more from the exact
-    # partition, without a solution on it ("stalled" until session 12).
+    # partition, without a solution on it (seeds 12 and 161 "stalled"
+    # until session 12; with the compiled steps going on to 500, 161 ends
+    # at the polish, and 124, solved by the primal-dual steps before, needs
+    # the primal repair).
     problem = edge_load_problem(seed)
     sol = solve(problem)
     assert sol.found and {"crossover", "primal_repair"} <= set(sol.extras["safeguards"])
