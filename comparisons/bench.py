@@ -95,6 +95,10 @@ def at_capacity(instance: dict, delta: float, seed: int) -> qpsolvers.Problem:
     return _problem(A, A @ x_star, lb, ub)
 
 
+# An untimed call above this many seconds: the solver is timed once there.
+SLOW_CALL = 0.5
+
+
 def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
     """Median time per problem and solver (seconds); NaN where a solver failed.
 
@@ -102,7 +106,10 @@ def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
     ``repeats`` timed calls in a row. Interleaving single calls would charge
     each solver for the others' leftovers: some peers leave worker threads
     spinning after they return (HiGHS, for one), which on a 2-core machine
-    slowed the next solver's call 2-3x whoever it was.
+    slowed the next solver's call 2-3x whoever it was. A solver whose
+    untimed call fails is not timed on that problem, and one whose untimed
+    call took more than ``SLOW_CALL`` seconds is timed once (at capacity,
+    OSQP runs 10 s to its iteration limit).
     """
     times = {name: np.full((len(problems), repeats), np.nan) for name in names}
     prepared = {name: [solvers.prepare(p, name) for p in problems] for name in names}
@@ -111,8 +118,12 @@ def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
             kwargs = solvers.settings_for(
                 name, solvers.HIGH if name != "partition" else solvers.DEFAULT
             )
-            qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
-            for r in range(repeats):
+            start = time.perf_counter()
+            sol = qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
+            if not sol.found:
+                continue
+            slow = time.perf_counter() - start > SLOW_CALL
+            for r in range(1 if slow else repeats):
                 start = time.perf_counter()
                 sol = qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
                 elapsed = time.perf_counter() - start

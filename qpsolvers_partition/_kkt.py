@@ -169,8 +169,10 @@ def partition_system(diag, P, q: np.ndarray, A, b: np.ndarray, x: np.ndarray, fr
     return P[np.ix_(free, free)], A[:, free], top, bottom
 
 
-# Largest augmented system solved densely by least squares when it is singular.
+# Largest augmented system solved densely by least squares when it is singular,
+# and the largest with a diagonal H_FF (and a dense A_F) factored densely.
 LSTSQ_MAX = 3000
+DENSE_AUGMENTED_MAX = 1000
 # Regularisations of the refined solve (relative to max |K|), tried in turn,
 # its steps, and the residual (relative to the largest term) it must reach.
 # A step shrinks the error along an eigenvalue lambda of K by
@@ -198,12 +200,16 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     """
     k, m = top.shape[0], bottom.shape[0]
     rhs = np.concatenate([top, bottom])
-    sparse = spa.issparse(A_F) or spa.issparse(H_FF) or H_FF.ndim == 1
+    # A diagonal H_FF beside a dense A_F: dense LAPACK up to DENSE_AUGMENTED_MAX
+    # (4-10x faster than SuperLU's overhead at 70-500, slower by 2600).
+    small = H_FF.ndim == 1 and k + m <= DENSE_AUGMENTED_MAX
+    sparse = spa.issparse(A_F) or spa.issparse(H_FF) or (H_FF.ndim == 1 and not small)
     if sparse:
         H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
         K = spa.bmat([[H, spa.csc_matrix(A_F).T], [spa.csc_matrix(A_F), None]], format="csc")
     else:
-        K = np.block([[H_FF, A_F.T], [A_F, np.zeros((m, m))]])
+        H = np.diag(H_FF) if H_FF.ndim == 1 else H_FF
+        K = np.block([[H, A_F.T], [A_F, np.zeros((m, m))]])
     sol = None
     if k >= m:
         solve = _lu_solver(K, sparse)

@@ -411,6 +411,24 @@ def test_augmented_solve_refines_rows_beside_large_multipliers():
     assert np.max(np.abs(A_F @ x_F - bottom) / size) <= 1e-14
 
 
+def test_augmented_solve_with_a_diagonal_H_dense_and_sparse_agree(monkeypatch):
+    # Up to DENSE_AUGMENTED_MAX rows a diagonal H_FF beside a dense A_F is
+    # factored by LAPACK (4-10x faster than SuperLU at 70-500); both refine.
+    from qpsolvers_partition import _kkt
+
+    rng = np.random.default_rng(0)
+    k, m = 74, 71
+    H, A = 10.0 ** rng.uniform(-3, 3, k), rng.standard_normal((m, k))
+    top, bottom = rng.standard_normal(k), rng.standard_normal(m)
+    x1, y1 = solve_augmented(H, A, top, bottom)
+    monkeypatch.setattr(_kkt, "DENSE_AUGMENTED_MAX", 0)  # SuperLU
+    x2, y2 = solve_augmented(H, A, top, bottom)
+    for x, y in ((x1, y1), (x2, y2)):
+        assert np.abs(H * x + A.T @ y - top).max() <= 1e-12 * (1 + np.abs(A.T @ y).max())
+        assert np.abs(A @ x - bottom).max() <= 1e-13 * (1 + (np.abs(A) @ np.abs(x)).max())
+    assert np.abs(x1 - x2).max() <= 1e-10 * (1 + np.abs(x2).max())
+
+
 def test_small_sparse_definite_P_is_factored_dense():
     # Below DENSE_P_MAX_N the sparse factorisations cost more than they save.
     base = random_problem(0, 80, 12, load=3.0)
