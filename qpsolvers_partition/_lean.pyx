@@ -418,6 +418,62 @@ cdef double _value_on_line(const double[::1] c0, const double[::1] w, const doub
     return value
 
 
+cdef double _line(const double[::1, :] As, const double[::1] step, const double[::1] b,
+                  double[::1] w) noexcept nogil:
+    """w = A' step (for the O(n) trial points of :func:`_value_on_line`); returns step'b."""
+    cdef Py_ssize_t j
+    for j in range(w.shape[0]):
+        w[j] = 0.0
+    _times_transpose(As, step, w)
+    return _dot(step, b)
+
+
+cdef bint _illinois(const double[::1] c0, const double[::1] w, const double[::1] p,
+                    const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
+                    const double[::1] b, const double[::1] y, const double[::1] step,
+                    double db, double[::1] y_new, const double[::1] anchor, double mu,
+                    double ta, double sa, double tb, double sb, double s0, double obj0,
+                    double best_t, double best_v, int max_evals, double* t_out) noexcept nogil:
+    """Illinois on the slope inside [ta, tb] (sa > 0 > sb), as ``_active_set._bracketed``.
+
+    Whether a point above obj0 (the value at t = 0) was found, its t in
+    ``t_out``: the root to 1e-3 of s0, or else the best point tried
+    (``best_t``, ``best_v`` to start: the bracket's lower end).
+    """
+    cdef int e, side = 0
+    cdef double t, v, sc
+    for e in range(max_evals):
+        t = tb - sb * (tb - ta) / (sb - sa)
+        if not ta < t < tb:
+            t = 0.5 * (ta + tb)
+        v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db, y_new,
+                           &sc) - _penalty(y_new, anchor, mu)
+        sc -= _penalty_slope(step, y_new, anchor, mu)
+        if v > best_v:
+            best_t, best_v = t, v
+        if fabs(sc) <= 1e-3 * s0:
+            if v >= obj0:
+                t_out[0] = t
+                return True
+            break
+        if sc > 0.0:
+            ta, sa = t, sc
+            if side == 1:
+                sb *= 0.5
+            side = 1
+        else:
+            tb, sb = t, sc
+            if side == -1:
+                sa *= 0.5
+            side = -1
+        if tb - ta <= 1e-15 * tb:
+            break
+    if best_t > 0.0 and best_v > obj0:
+        t_out[0] = best_t
+        return True
+    return False
+
+
 cdef double _penalty_slope(const double[::1] step, const double[::1] y_new,
                            const double[::1] anchor, double mu) noexcept nogil:
     """mu step'(y_new - anchor): the proximal term's share of the slope."""
@@ -557,8 +613,11 @@ def newton_loop(
     Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
     (``prox_start`` times the largest diagonal entry of S at first) and moves
     the anchor, dividing mu by 10, whenever |ascent| <= ``prox_solved`` |g|.
-    A nearly linear piece, a line search without increase, a Newton step on
-    one piece that leaves a residual (rounding) or ``max_steps`` stop the loop.
+    A nearly linear piece gets a longer step (geometric extension, then
+    Illinois), as in the globalised iteration. A nearly linear piece whose
+    step proves infeasibility, a line search without increase, a Newton
+    step on one piece that leaves a residual (rounding) or ``max_steps``
+    stop the loop.
 
     ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
     tolerance of the caller's rows. Past ``deadline`` (a ``time.perf_counter``
@@ -567,12 +626,12 @@ def newton_loop(
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
-    searched, singular, mu, anchor, stop)``, ``lower`` and ``upper`` the
+    searched, singular, mu, anchor, stop, extended)``, ``lower`` and ``upper`` the
     partition of x as uint8 masks; when not converged only ``steps``,
     ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
     the proximal term in force there: mu = 0 when none). ``searched``,
-    ``singular``: whether a line search ran, whether S was singular at some
-    step.
+    ``singular``, ``extended``: whether a line search ran, whether S was
+    singular at some step, whether a step was extended past its unit length.
     """
     cdef int m = <int>As.shape[0], n = <int>As.shape[1]
     cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0, side
@@ -584,6 +643,8 @@ def newton_loop(
     cdef double t, ta, tb, sa, sb, sc, best_t, best_v, v
     cdef double eps = DBL_EPSILON
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
+    cdef bint extended = False, bracketed
+    cdef double va
     cdef bint late = False
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
@@ -666,9 +727,48 @@ def newton_loop(
             if first or (s1 >= 0.0 and s1 <= linear * s0):
                 ok = True
             elif s1 >= 0.0:
-                # Nearly linear: an extended step or a certificate, the
-                # globalised iteration's business.
+                # Nearly linear: a certificate is the globalised iteration's
+                # business; otherwise a longer step, as _active_set._line_search
+                # takes (full-body problems at capacity handed off here, and
+                # each step in numpy cost 1 ms against 80 us here).
                 ok = False
+                if prox or not (_certificate_margin(As, lb, ub, b, step, scratch)
+                                > certificate_margin):
+                    unit = False
+                    db = _line(As, step, b, w)
+                    obj0 = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 0.0, db,
+                                          y_new, &sc) - _penalty(y_new, anchor, mu)
+                    va = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 1.0, db,
+                                        y_new, &sc) - _penalty(y_new, anchor, mu)
+                    ta, sa, t = 1.0, s1, 1.0
+                    bracketed = False
+                    for e in range(max_brackets):
+                        t = ta * extension
+                        v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db, y_new,
+                                           &sc) - _penalty(y_new, anchor, mu)
+                        sc -= _penalty_slope(step, y_new, anchor, mu)
+                        if sc <= linear * s0:
+                            bracketed = True
+                            if sc >= 0.0:
+                                ok = extended = True
+                            else:
+                                searched = True
+                                ok = _illinois(c0, w, p, inv_p, lb, ub, b, y, step, db, y_new,
+                                               anchor, mu, ta, sa, t, sc, s0, obj0, ta, va,
+                                               max_evals, &t)
+                            break
+                        ta, sa, va = t, sc, v
+                    if not bracketed:
+                        ok = extended = True
+                        t = ta
+                    if ok:
+                        new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c,
+                                            u, x, g, &xmax)
+                        new_obj -= _penalty(y_new, anchor, mu)
+                    if ok and _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax,
+                                         &residual):
+                        converged = True
+                        break
             else:
                 change = new_obj - obj
                 if fabs(change) <= 1e3 * eps * fabs(obj):
@@ -679,10 +779,7 @@ def newton_loop(
                     # Illinois on the slope, as _active_set._line_search does.
                     searched = True
                     unit = False
-                    for j in range(n):
-                        w[j] = 0.0
-                    _times_transpose(As, step, w)
-                    db = _dot(step, b)
+                    db = _line(As, step, b, w)
                     # Trial values compare with the start's value computed
                     # the same way, not with obj: no rounding-level ties.
                     obj0 = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 0.0, db,
@@ -702,36 +799,9 @@ def newton_loop(
                             break
                         tb, sb = t, sc
                     if not ok:
-                        best_t, best_v = ta, (obj0 if ta == 0.0 else v)
-                        side = 0
-                        for e in range(max_evals):
-                            t = tb - sb * (tb - ta) / (sb - sa)
-                            if not ta < t < tb:
-                                t = 0.5 * (ta + tb)
-                            v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db,
-                                               y_new, &sc) - _penalty(y_new, anchor, mu)
-                            sc -= _penalty_slope(step, y_new, anchor, mu)
-                            if v > best_v:
-                                best_t, best_v = t, v
-                            if fabs(sc) <= 1e-3 * s0:
-                                if v >= obj0:
-                                    ok = True
-                                break
-                            if sc > 0.0:
-                                ta, sa = t, sc
-                                if side == 1:
-                                    sb *= 0.5
-                                side = 1
-                            else:
-                                tb, sb = t, sc
-                                if side == -1:
-                                    sa *= 0.5
-                                side = -1
-                            if tb - ta <= 1e-15 * tb:
-                                break
-                        if not ok and best_t > 0.0 and best_v > obj0:
-                            ok = True
-                            t = best_t
+                        ok = _illinois(c0, w, p, inv_p, lb, ub, b, y, step, db, y_new, anchor,
+                                       mu, ta, sa, tb, sb, s0, obj0, ta,
+                                       obj0 if ta == 0.0 else v, max_evals, &t)
                     if ok:
                         # The accepted point in full: x, g and the value from A itself.
                         new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c,
@@ -843,7 +913,7 @@ def newton_loop(
     return (converged, steps, work_arr[o:o + m], work_arr[0:n],
             flags_arr[n:2 * n], flags_arr[2 * n:3 * n], work_arr[o + 2 * m:o + 3 * m],
             work_arr[o + 6 * m:o + 7 * m], work_arr[2 * n:3 * n], residual, searched, singular,
-            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop])
+            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop], extended)
 
 
 def kkt_diagonal(

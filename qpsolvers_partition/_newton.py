@@ -137,6 +137,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         mu,
         anchor,
         stop,
+        extended,
     ) = _lean.newton_loop(
         As,
         rows,
@@ -161,7 +162,9 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         CERTIFICATE_MARGIN,
         _deadline.current(),
     )
-    safeguards = ["line_search"] * searched + ["singular_schur"] * singular
+    safeguards = (
+        ["extended_step"] * extended + ["line_search"] * searched + ["singular_schur"] * singular
+    )
     if converged:
         partition = Partition(lower.view(bool), upper.view(bool))
         return Converged(y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)

@@ -139,3 +139,30 @@ def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
     assert sol.extras["iterations"] == handoff.steps - 1
     reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
     assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+
+
+@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch):
+    # Muscle weights from 0.1 to 10 at capacity: a step along a nearly
+    # linear piece, where the maximiser lies beyond the unit step. Until
+    # session 12 the kernel handed such a step to the numpy iteration (1 ms
+    # a step against 80 us); it now extends it itself, as that one does.
+    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    base = at_capacity(body[21 % len(body)], 1e-6, 21)
+    p = 10.0 ** np.random.default_rng(21).uniform(-1, 1, base.q.size)
+    problem = qpsolvers.Problem(np.diag(p), base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
+    lean = []
+    original = _newton.compiled_steps
+
+    def recording(*args):
+        lean.append(original(*args))
+        return lean[-1]
+
+    monkeypatch.setattr(_newton, "compiled_steps", recording)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (result,) = lean
+    assert isinstance(result, _newton.Converged) and "extended_step" in result.safeguards
+    assert "extended_step" in sol.extras["safeguards"]
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
