@@ -761,14 +761,6 @@ def newton_loop(
                     if not bracketed:
                         ok = extended = True
                         t = ta
-                    if ok:
-                        new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c,
-                                            u, x, g, &xmax)
-                        new_obj -= _penalty(y_new, anchor, mu)
-                    if ok and _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax,
-                                         &residual):
-                        converged = True
-                        break
             else:
                 change = new_obj - obj
                 if fabs(change) <= 1e3 * eps * fabs(obj):
@@ -802,15 +794,15 @@ def newton_loop(
                         ok = _illinois(c0, w, p, inv_p, lb, ub, b, y, step, db, y_new, anchor,
                                        mu, ta, sa, tb, sb, s0, obj0, ta,
                                        obj0 if ta == 0.0 else v, max_evals, &t)
-                    if ok:
-                        # The accepted point in full: x, g and the value from A itself.
-                        new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c,
-                                            u, x, g, &xmax)
-                        new_obj -= _penalty(y_new, anchor, mu)
-                    if ok and _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax,
-                                         &residual):
-                        converged = True
-                        break
+            if ok and not unit:
+                # The accepted point of a line search in full: x, g and the
+                # value from A itself.
+                new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u, x, g,
+                                    &xmax)
+                new_obj -= _penalty(y_new, anchor, mu)
+                if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
+                    converged = True
+                    break
             if not ok:
                 steps = k - 1
                 stop = 1 if s1 >= 0.0 else 2

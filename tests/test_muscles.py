@@ -121,16 +121,8 @@ def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
     # with a residual of rounding, and the polish follows at once. Until
     # session 12 the kernel stopped at 50 steps, and the numpy iteration's
     # stall test, reset by the residual's rounding noise, took 10-26 more.
-    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
-    problem = at_capacity(body[2], 1e-6, 2)
-    lean = []
-    original = _newton.compiled_steps
-
-    def recording(*args):
-        lean.append(original(*args))
-        return lean[-1]
-
-    monkeypatch.setattr(_newton, "compiled_steps", recording)
+    problem = at_capacity(_full_body_poses()[2], 1e-6, 2)
+    lean = _record_compiled_steps(monkeypatch)
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
     (handoff,) = lean
@@ -147,18 +139,11 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
     # linear piece, where the maximiser lies beyond the unit step. Until
     # session 12 the kernel handed such a step to the numpy iteration (1 ms
     # a step against 80 us); it now extends it itself, as that one does.
-    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    body = _full_body_poses()
     base = at_capacity(body[21 % len(body)], 1e-6, 21)
     p = 10.0 ** np.random.default_rng(21).uniform(-1, 1, base.q.size)
     problem = qpsolvers.Problem(np.diag(p), base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
-    lean = []
-    original = _newton.compiled_steps
-
-    def recording(*args):
-        lean.append(original(*args))
-        return lean[-1]
-
-    monkeypatch.setattr(_newton, "compiled_steps", recording)
+    lean = _record_compiled_steps(monkeypatch)
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
     (result,) = lean
@@ -166,3 +151,21 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
     assert "extended_step" in sol.extras["safeguards"]
     reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
     assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+
+
+def _full_body_poses() -> list[dict]:
+    """The bundled full-body poses with all 71 rows."""
+    return [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+
+
+def _record_compiled_steps(monkeypatch) -> list:
+    """The results of the compiled kernel's calls, appended as they come."""
+    results = []
+    original = _newton.compiled_steps
+
+    def recording(*args):
+        results.append(original(*args))
+        return results[-1]
+
+    monkeypatch.setattr(_newton, "compiled_steps", recording)
+    return results
