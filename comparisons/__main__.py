@@ -1,11 +1,12 @@
-"""Command line: ``python -m comparisons {run,gate,report,muscles,bench,near-limit}``.
+"""Command line: ``python -m comparisons {run,gate,report,muscles,bench,near-limit,capacity}``.
 
 ``run`` benchmarks a corpus and writes ``results.csv``, ``report.md`` and PNG
 plots; ``gate`` is the CI accuracy check (exit status 1 on violation);
 ``report`` re-renders the report and plots from an existing ``results.csv``;
 ``muscles`` runs static optimisation over a gait cycle (comparisons/gait.py);
 ``bench`` prints every speed ratio of the speed targets (comparisons/bench.py);
-``near-limit`` is the stress run at the seed size (comparisons/near_limit.py).
+``near-limit`` is the stress run at the seed size (comparisons/near_limit.py);
+``capacity`` times every bundled MyoSuite pose at capacity (comparisons/capacity.py).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from . import (
     bench,
+    capacity,
     corpora,
     environment,
     gait,
@@ -30,7 +32,7 @@ from . import (
 )
 
 # Subcommands with their own argument parsers.
-PASSTHROUGH = {"bench": bench.main, "near-limit": near_limit.main}
+PASSTHROUGH = {"bench": bench.main, "near-limit": near_limit.main, "capacity": capacity.main}
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 

@@ -95,6 +95,9 @@ RANK_DEFICIT_MAX = 100
 # definite path only (``solve_dual``'s ``cross_over``).
 STALL_STEPS = 3
 STALLS = 6
+# A max_iter below this is the caller's budget (real-time frames): no exact
+# solves after it, and no last resort (``partition_``). The smallest default.
+BUDGET_MIN_ITER = 200
 
 
 @dataclass
@@ -535,7 +538,11 @@ def solve_dual(
     cert = _certificate(dual, it)
     if cert is not None:
         return _result("primal_infeasible", dual, it, k, safeguards, certificate=cert)
-    if k < settings.max_iter:
+    ran_out = k >= settings.max_iter
+    # Out of steps, the same exact solves, unless max_iter is the caller's
+    # budget: at capacity with curvatures 1e-3 to 1e3 the iteration ran to
+    # max_iter (1248 steps) without a stall, and the crossover solved it.
+    if not ran_out or (cross_over and settings.max_iter >= BUDGET_MIN_ITER):
         # Progress stopped at rounding level: large multipliers or a badly
         # scaled P make q + A'y lose digits to cancellation. The augmented KKT
         # system of the partition does not; its answer must still meet the
@@ -565,8 +572,7 @@ def solve_dual(
             x, y, part, res, labels = crossed
             safeguards = sorted(set(safeguards) | set(labels))
             return Result("optimal", x, y, k, part, safeguards, residual=res)
-        return _result("stalled", dual, it, k, safeguards, residual=res)
-    return _result("max_iter", dual, it, k, safeguards, residual=res)
+    return _result("max_iter" if ran_out else "stalled", dual, it, k, safeguards, residual=res)
 
 
 def _refinement_factor(S, free_count: int):

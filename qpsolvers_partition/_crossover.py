@@ -29,7 +29,7 @@ WEAKEST_FREES = 3
 def crossover(
     qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, tol: float, repair: bool = False
 ) -> tuple | None:
-    """Exact KKT point from a partition a few bounds away: (x, y, partition, residual) or None.
+    """Exact KKT point from a partition a few bounds away, or None.
 
     Primal-dual active-set steps (:func:`primal_dual_steps`), then, when
     they fail and ``repair`` is set, primal active-set steps from a

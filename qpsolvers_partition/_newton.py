@@ -53,8 +53,9 @@ PROX_MU_START = 1e-2
 PROX_SOLVED = 0.1
 # Relative margin of a Farkas certificate that rounding cannot explain.
 CERTIFICATE_MARGIN = 1e-9
-# Steps before the globalised iteration takes over (a lean step never cycles,
-# it is monotone, but long runs are the globalised iteration's business).
+# Lean steps (compiled, or numpy_steps) before the globalised iteration takes
+# over (a lean step never cycles, it is monotone, but long runs are the
+# globalised iteration's business).
 # 50 until session 12: full-body muscle problems at capacity (71 x 416) need
 # 50-80, and each step the globalised iteration takes in numpy costs about
 # 1 ms against the kernel's 80 us.

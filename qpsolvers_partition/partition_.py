@@ -21,7 +21,7 @@ import time
 import numpy as np
 from qpsolvers import ActiveSet, ParamError, Problem, Solution, SolverError
 
-from ._active_set import RANK_DEFICIENT, Result, Settings, solve_dual
+from ._active_set import BUDGET_MIN_ITER, RANK_DEFICIENT, Result, Settings, solve_dual
 from ._alm import solve_alm
 from ._box import Partition
 from ._deadline import OutOfTime, deadline
@@ -36,7 +36,7 @@ from ._weakly_convex import solve_weakly_convex
 # dual iteration frees one or two bounds a step, as a simplex method pivots:
 # staircases with n - m = 2 needed 186 to 830 steps at n = 602 and 1502
 # (sparse), and up to 2.9n at n = 152 (dense), a millisecond each.
-MIN_DEFAULT_ITER = 200
+MIN_DEFAULT_ITER = BUDGET_MIN_ITER
 MAX_DEFAULT_ITER = 3000
 
 

@@ -238,3 +238,16 @@ def test_exact_gap_sums_the_terms_of_qpsolvers_gap_exactly():
     assert sol.duality_gap() != expected
     sol.z_box = np.array([1.0])  # at the upper bound: ub * z_box is added
     assert exact_gap(problem, sol) == float(Fraction(expected) + Fraction(x))
+
+
+def test_capacity_command_solves_every_pose_at_capacity(capsys):
+    from comparisons import capacity
+
+    cases = capacity.problems(1, 0)
+    assert len(cases) == 49
+    for (m, n, delta), problem in cases:
+        assert delta in capacity.DISTANCES and problem.A.shape == (m, n)
+        # Feasible by construction: the torques are those of a point of the box.
+    assert capacity.main(["--draws", "1", "--solvers", "partition"]) == 0
+    out = capsys.readouterr().out
+    assert "partition  solved 49/49" in out

@@ -45,12 +45,15 @@ def test_wide_curvature_range_solves():
     assert solve(wide_curvature_problem(9)).found
 
 
-@pytest.mark.parametrize("seed, safeguard", [(2, "alm"), (36, "alm"), (55, "crossover")])
+@pytest.mark.parametrize(
+    "seed, safeguard", [(2, "primal_repair"), (36, "alm"), (55, "primal_repair")]
+)
 def test_wide_curvature_solved_by_a_fallback(seed, safeguard):
     # The dual iteration ends max_iter on 2 and 36 (seed 8, stalled until it
     # went on after its first stalls, is now solved by the iteration itself).
-    # It stalls on 55, where the augmented Lagrangian solved it until the
-    # crossover's primal repair did (session 12).
+    # It stalls on 55. The augmented Lagrangian solved all three until
+    # session 12; the crossover's primal repair now solves 55 after the
+    # stall and 2 after max_iter (a default max_iter is not a budget).
     problem = wide_curvature_problem(seed)
     sol = solve(problem)
     assert sol.found and safeguard in sol.extras["safeguards"]
@@ -79,11 +82,13 @@ def test_a_lowered_max_iter_is_a_budget(seed, monkeypatch):
         assert sol.found and "crossover" in sol.extras["safeguards"]
 
 
-def test_max_iter_of_200_keeps_the_last_resort():
+@pytest.mark.parametrize("seed, safeguard", [(2, "primal_repair"), (36, "alm")])
+def test_max_iter_of_200_keeps_the_last_resort(seed, safeguard):
     # 200 was the default before it grew with n: given explicitly it is not
-    # a budget, and the augmented Lagrangian still runs after the dual.
-    sol = solve(wide_curvature_problem(2), max_iter=200)
-    assert sol.found and "alm" in sol.extras["safeguards"]
+    # a budget, and the exact solves after max_iter (seed 2: the crossover's
+    # primal repair) and the augmented Lagrangian (seed 36) still run.
+    sol = solve(wide_curvature_problem(seed), max_iter=200)
+    assert sol.found and safeguard in sol.extras["safeguards"]
 
 
 def test_wide_curvature_failure_is_honest():

@@ -169,3 +169,33 @@ def _record_compiled_steps(monkeypatch) -> list:
 
     monkeypatch.setattr(_newton, "compiled_steps", recording)
     return results
+
+
+def _wide_at_capacity(seed: int) -> qpsolvers.Problem:
+    """A bundled pose at capacity with curvatures 1e-3 to 1e3 and a random q (a review's sweep)."""
+    rng = np.random.default_rng(5000 + seed)
+    poses = load_bundled()
+    delta = float(rng.choice([1e-8, 1e-6, 1e-4, 1e-2, 0.1]))
+    base = at_capacity(poses[seed % len(poses)], delta, seed)
+    n = base.q.size
+    p = 10.0 ** rng.uniform(-3, 3, n)
+    q = rng.standard_normal(n) * float(rng.choice([0, 0.01, 1, 100]))
+    return qpsolvers.Problem(np.diag(p), q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
+
+
+def test_out_of_steps_the_exact_solves_still_run():
+    # 1248 dual steps (max_iter = 3n) without a stall, after the kernel's
+    # 500 (a review found it when the kernel's cap went from 50 to 500):
+    # the crossover from the last point finds the solution, as after a
+    # stall. Under a budget (max_iter below 200) nothing runs after it.
+    problem = _wide_at_capacity(185)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    assert sol.extras["iterations"] == 3 * problem.q.size
+    peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+    assert peer.found
+    peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
+    assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+    budget = solve(problem, max_iter=150)
+    assert not budget.found and budget.extras["status"] == "max_iter"
+    assert "crossover" not in budget.extras["safeguards"]
