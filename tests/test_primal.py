@@ -1,7 +1,6 @@
 """The crossover's last repair: primal active-set steps from a feasible point (``_primal``)."""
 
 import numpy as np
-import pytest
 import qpsolvers
 import scipy.sparse as spa
 from problems import PEERS, edge_load_problem, qpsolvers_kkt_rel, random_problem, solve
@@ -17,16 +16,15 @@ def _partition(n: int, lower=(), upper=()) -> Partition:
     return Partition(lo, up)
 
 
-@pytest.mark.parametrize("seed", [12, 124])
-def test_edge_of_capacity_three_bounds_from_the_exact_partition(seed):
+def test_edge_of_capacity_three_bounds_from_the_exact_partition():
     # Solutions with exactly m free variables, some 1e-7 from a bound with
     # z = 0: the dual iteration, the augmented Lagrangian and the
     # primal-dual steps all ended three bounds or more from the exact
     # partition, without a solution on it (seeds 12 and 161 "stalled"
     # until session 12; with the compiled steps going on to 500, 161 ends
-    # at the polish, and 124, solved by the primal-dual steps before, needs
-    # the primal repair).
-    problem = edge_load_problem(seed)
+    # at the polish). Seed 124 needs the repair with one BLAS thread and
+    # not with two (CI): rounding decides; seed 12 needs it with both.
+    problem = edge_load_problem(12)
     sol = solve(problem)
     assert sol.found and {"crossover", "primal_repair"} <= set(sol.extras["safeguards"])
     assert qpsolvers_kkt_rel(sol) <= 1e-11
