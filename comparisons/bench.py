@@ -61,13 +61,14 @@ def instances() -> dict[str, list[qpsolvers.Problem]]:
             for mp in (muscle_problem(s, "heavy", 90, 17) for s in range(5))
         ],
     }
-    bundled = [inst for inst in load_bundled() if inst.get("feasible", True)]
+    poses = load_bundled()
+    bundled = [inst for inst in poses if inst.get("feasible", True)]
     for label, prefix in (("myosim full body", "fullbody"), ("myosim legs", "legs")):
         chosen = [i for i in bundled if i["name"].startswith(prefix)]
         if chosen:
             families[label] = [_problem(i["A"], i["T"], i["lb"], i["ub"]) for i in chosen]
     # Any full-body pose with all 71 rows: the torques are made feasible here.
-    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    body = [i for i in poses if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
     if body:
         families["full body at capacity"] = [
             at_capacity(i, delta, seed)
@@ -88,11 +89,14 @@ def at_capacity(instance: dict, delta: float, seed: int) -> qpsolvers.Problem:
     b = A x*, x* = (1 - delta) v + delta u, with v the vertex of the box that
     maximises w'Ax for a random w and u a random point of the box.
     """
-    rng = np.random.default_rng(seed)
     A, lb, ub = instance["A"], instance["lb"], instance["ub"]
+    return _problem(A, torques_at_capacity(A, lb, ub, delta, np.random.default_rng(seed)), lb, ub)
+
+
+def torques_at_capacity(A, lb, ub, delta: float, rng: np.random.Generator) -> np.ndarray:
+    """A x*, x* = (1 - delta) v + delta u (see :func:`at_capacity`), drawn from ``rng``."""
     vertex = np.where(A.T @ rng.standard_normal(A.shape[0]) > 0.0, ub, lb)
-    x_star = (1.0 - delta) * vertex + delta * rng.uniform(lb, ub)
-    return _problem(A, A @ x_star, lb, ub)
+    return A @ ((1.0 - delta) * vertex + delta * rng.uniform(lb, ub))
 
 
 # An untimed call above this many seconds: the solver is timed once there.

@@ -26,6 +26,7 @@ import qpsolvers
 import scipy.sparse as spa
 
 from . import environment
+from .bench import torques_at_capacity
 from .corpora.myosim import load_bundled
 
 DISTANCES = (1e-6, 1e-4, 1e-2)
@@ -47,11 +48,10 @@ def problems(draws: int, seed: int) -> list[tuple[tuple, qpsolvers.Problem]]:
             A, lb, ub = pose["A"], pose["lb"], pose["ub"]
             m, n = A.shape
             delta = float(rng.choice(DISTANCES))
-            vertex = np.where(A.T @ rng.standard_normal(m) > 0.0, ub, lb)
-            x_star = (1.0 - delta) * vertex + delta * rng.uniform(lb, ub)
+            b = torques_at_capacity(A, lb, ub, delta, rng)
             p = 10.0 ** rng.uniform(-1.0, 1.0, n) if rng.random() < 0.5 else np.ones(n)
             P = spa.diags(p, format="csc")
-            problem = qpsolvers.Problem(P, np.zeros(n), A=A, b=A @ x_star, lb=lb, ub=ub)
+            problem = qpsolvers.Problem(P, np.zeros(n), A=A, b=b, lb=lb, ub=ub)
             out.append(((m, n, delta), problem))
     return out
 

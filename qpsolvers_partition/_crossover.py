@@ -17,7 +17,7 @@ from ._box import Partition, blocked_step
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
 from ._primal import primal_repair
-from ._residuals import kkt_point, partition_residual, wrong_sign
+from ._residuals import kkt_point, partition_residual, rows_met, stationarity_terms, wrong_sign
 from ._validation import BoxQP
 
 # Active-set steps per crossover, and of them the frees of the weakest bound
@@ -74,7 +74,7 @@ def primal_dual_steps(
         x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))
         solved = solve_on_partition(qp, x, part, y)
         least_squares = x
-        if solved is not None and not _rows_met(qp, solved[0]):
+        if solved is not None and not rows_met(qp, solved[0], ROWS_MET):
             # More rows than free variables: a least-squares point only.
             least_squares, solved = solved[0], None
         if solved is not None:
@@ -117,13 +117,6 @@ def primal_dual_steps(
 ROWS_MET = 1e-9
 
 
-def _rows_met(qp: BoxQP, x: np.ndarray) -> bool:
-    """Whether A x = b holds to ROWS_MET, relative to the rows' largest term."""
-    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
-    size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
-    return float(np.abs(qp.A @ x - qp.b).max(initial=0.0)) <= ROWS_MET * size
-
-
 def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None:
     """A mask of the one movable fixed variable whose |z| is smallest against its terms."""
     weakness = _weakness(qp, part, x, y, z_box)
@@ -137,9 +130,7 @@ def _weakest_bound(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray | None
 def _weakness(qp: BoxQP, part: Partition, x, y, z_box) -> np.ndarray:
     """|z_j| against the terms of its stationarity row, for movable fixed variables (else inf)."""
     movable = ~part.free & (qp.lb < qp.ub)
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
-    terms = np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
-    return np.where(movable, np.abs(z_box) / terms, np.inf)
+    return np.where(movable, np.abs(z_box) / stationarity_terms(qp, x, y), np.inf)
 
 
 # Fixed variables freed alone by _one_free_repair: this many from each of
@@ -210,7 +201,7 @@ def _checked(qp: BoxQP, solved: tuple, part: Partition, tol: float) -> tuple:
     inside = clip_to_box(solved[0], qp.lb, qp.ub)
     point = np.clip(solved[0], qp.lb, qp.ub) if inside is None else inside
     res = partition_residual(qp, point, solved[1], part)
-    exact = inside is not None and res <= tol and _rows_met(qp, solved[0])
+    exact = inside is not None and res <= tol and rows_met(qp, solved[0], ROWS_MET)
     return ((inside, solved[1], part, res) if exact else None), res
 
 

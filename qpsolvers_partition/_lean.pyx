@@ -634,13 +634,13 @@ def newton_loop(
     singular at some step, whether a step was extended past its unit length.
     """
     cdef int m = <int>As.shape[0], n = <int>As.shape[1]
-    cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0, side
+    cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0
     cdef double xmax, s0, s1, value = 0.0, new_value, change, residual = 0.0
     cdef double obj = 0.0, new_obj, mu = 0.0, big_g, big_a, big_y, last_g = 0.0, last_y = 0.0
     cdef double mass = 0.0
     cdef bint rebuild
     cdef int stop = 0
-    cdef double t, ta, tb, sa, sb, sc, best_t, best_v, v
+    cdef double t, ta, tb, sa, sb, sc, v
     cdef double eps = DBL_EPSILON
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
     cdef bint extended = False, bracketed

@@ -24,7 +24,7 @@ from . import _deadline
 from ._box import Partition, blocked_step
 from ._kkt import clip_to_box
 from ._polish import solve_on_partition
-from ._residuals import kkt_point, partition_residual, wrong_sign
+from ._residuals import kkt_point, partition_residual, rows_met, stationarity_terms, wrong_sign
 from ._validation import BoxQP
 
 # The largest problems repaired, and the steps per repair. scipy's BVLS
@@ -51,10 +51,8 @@ def primal_repair(
     for a diagonal P and a dense A up to ``PRIMAL_MAX_ROWS`` rows and
     ``PRIMAL_MAX_ENTRIES`` entries.
     """
-    A = qp.A
-    if qp.diag is None or not isinstance(A, np.ndarray) or not 0 < qp.m <= PRIMAL_MAX_ROWS:
-        return None
-    if A.size > PRIMAL_MAX_ENTRIES:
+    dense = isinstance(qp.A, np.ndarray) and qp.A.size <= PRIMAL_MAX_ENTRIES
+    if qp.diag is None or not dense or not 0 < qp.m <= PRIMAL_MAX_ROWS:
         return None
     start = feasible_point(qp, x, part)
     if start is None:
@@ -70,21 +68,20 @@ def feasible_point(qp: BoxQP, x: np.ndarray, part: Partition) -> tuple | None:
     ``ROWS_MET`` (no feasible point found).
     """
     x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, np.clip(x, qp.lb, qp.ub)))
-    r = qp.b - qp.A @ x
-    if not _rows_met(qp, x, r):
+    if not rows_met(qp, x, ROWS_MET):
         movable = np.flatnonzero(qp.lb < qp.ub)
         if movable.size == 0:
             return None
         step = lsq_linear(
             qp.A[:, movable],
-            r,
+            qp.b - qp.A @ x,
             bounds=(qp.lb[movable] - x[movable], qp.ub[movable] - x[movable]),
             method="bvls",
             tol=1e-14,
         )
         x = x.copy()
         x[movable] = np.clip(x[movable] + step.x, qp.lb[movable], qp.ub[movable])
-        if not _rows_met(qp, x, qp.b - qp.A @ x):
+        if not rows_met(qp, x, ROWS_MET):
             return None
     lower = x <= qp.lb
     return x, Partition(lower, (x >= qp.ub) & ~lower)
@@ -112,7 +109,7 @@ def primal_active_set(
             continue
         x = inside
         z_box, _ = kkt_point(qp, x, y, ~part.free)
-        wrong = wrong_sign(qp, part, z_box) / _stationarity_terms(qp, x, y)
+        wrong = wrong_sign(qp, part, z_box) / stationarity_terms(qp, x, y)
         j = int(np.argmax(wrong))
         if wrong[j] <= SIGN_ROUNDING:
             res = partition_residual(qp, x, y, part)
@@ -125,13 +122,3 @@ def primal_active_set(
         lower[j] = upper[j] = False
         part = Partition(lower, upper)
     return None
-
-
-def _stationarity_terms(qp: BoxQP, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """|p_j x_j| + |q_j| + |a_j'y| for each variable (never 0)."""
-    return np.abs(qp.diag * x) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
-
-
-def _rows_met(qp: BoxQP, x: np.ndarray, r: np.ndarray) -> bool:
-    size = max(1.0, float((np.abs(qp.A) @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
-    return float(np.abs(r).max(initial=0.0)) <= ROWS_MET * size

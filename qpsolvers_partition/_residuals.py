@@ -61,6 +61,19 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
 
 
+def rows_met(qp: BoxQP, x: np.ndarray, tol: float) -> bool:
+    """Whether A x = b holds to ``tol`` relative to the rows' largest term."""
+    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
+    return float(np.abs(qp.A @ x - qp.b).max(initial=0.0)) <= tol * size
+
+
+def stationarity_terms(qp: BoxQP, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """|(Px)_j| + |q_j| + |a_j'y| for each variable (never 0): the size of z_j's row."""
+    Px = qp.diag * x if qp.diag is not None else qp.P @ x
+    return np.abs(Px) + np.abs(qp.q) + np.abs(qp.A.T @ y) + np.finfo(float).tiny
+
+
 def wrong_sign(qp: BoxQP, part: Partition, z_box: np.ndarray) -> np.ndarray:
     """How far each bound multiplier is on the wrong side of 0 (0 where right).
 

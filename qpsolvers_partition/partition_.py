@@ -264,7 +264,7 @@ def _needs_last_resort(result: Result, options: Settings) -> bool:
     default grew with n): that is the caller's budget (real-time frames).
     """
     failed = result.status in ("stalled", "max_iter")
-    return failed and options.max_iter >= MIN_DEFAULT_ITER
+    return failed and options.max_iter >= BUDGET_MIN_ITER
 
 
 def _after(tried: Result, found: Result) -> Result:
