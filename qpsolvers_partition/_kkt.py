@@ -40,11 +40,32 @@ DRIFT_RATIO = 1e6
 SPARSE_MIN_ROWS = 500
 
 
+# Entries (rows^2 x columns) of the largest matrix product OpenBLAS runs on
+# the calling thread (measured, OpenBLAS 0.3.31: 71 rows x 60 columns on one
+# thread, x 100 on two). A product split over threads first wakes a sleeping
+# one: on 2 shared cores a 71 x 416 Gram product then took 3-24 ms, against
+# 0.15-0.25 ms in blocks this size.
+SERIAL_PRODUCT = 262_144
+# Fewer columns a block than this: a product too large to split.
+SERIAL_MIN_COLUMNS = 16
+
+
 def weighted_gram(A, w: np.ndarray) -> np.ndarray:
-    """Return ``A diag(w) A'`` (w >= 0) as a dense array."""
+    """Return ``A diag(w) A'`` (w >= 0) as a dense array.
+
+    Dense: in blocks of columns that BLAS runs on the calling thread.
+    """
     if spa.issparse(A):
         return np.asarray((A.multiply(w) @ A.T).todense())
-    return (A * w) @ A.T
+    m, n = A.shape
+    width = SERIAL_PRODUCT // max(m * m, 1)
+    if n <= width or width < SERIAL_MIN_COLUMNS:
+        return (A * w) @ A.T
+    S = np.zeros((m, m))
+    for j in range(0, n, width):
+        block = A[:, j : j + width]
+        S += (block * w[j : j + width]) @ block.T
+    return S
 
 
 class DiagonalSchur:
@@ -185,11 +206,14 @@ REFINE_TOL = 1e-14
 
 
 def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
-    """Solve [[H_FF, A_F'], [A_F, 0]] [x_F; y] = [top; bottom] by LU of the full matrix.
+    """Solve [[H_FF, A_F'], [A_F, 0]] [x_F; y] = [top; bottom] to the augmented system's accuracy.
 
     The Schur complement squares the conditioning of the free block, and
     recovering x_F = -H_FF^{-1}(q_F + A_F'y) from large multipliers y loses
-    digits to cancellation; the augmented system does neither. ``H_FF`` is a
+    digits to cancellation; the augmented system does neither. A positive
+    diagonal H_FF beside a small dense A_F goes through S nonetheless, refined
+    on the augmented residual until that meets the LU path's test; otherwise
+    (and where that fails) an LU of the full matrix. ``H_FF`` is a
     vector (diagonal) or a dense matrix. When A_F lacks full row rank (fewer
     free variables than rows at a degenerate vertex) the matrix is singular
     but the system may still be consistent: x_F is then unique and y is not,
@@ -200,10 +224,22 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     """
     k, m = top.shape[0], bottom.shape[0]
     rhs = np.concatenate([top, bottom])
-    # A diagonal H_FF beside a dense A_F: dense LAPACK up to DENSE_AUGMENTED_MAX
-    # (4-10x faster than SuperLU's overhead at 70-500, slower by 2600).
+    # A diagonal H_FF beside a dense A_F: dense up to DENSE_AUGMENTED_MAX (LAPACK's
+    # LU 4-10x faster than SuperLU's overhead at 70-500, slower by 2600).
     small = H_FF.ndim == 1 and k + m <= DENSE_AUGMENTED_MAX
     sparse = spa.issparse(A_F) or spa.issparse(H_FF) or (H_FF.ndim == 1 and not small)
+    if small and not sparse and k >= m and (H_FF > 0.0).all():
+        # Through S = A_F H^-1 A_F', refined on the augmented residual: the
+        # accuracy of the augmented system where the refinement converges, and
+        # no LU of order k + m, which OpenBLAS splits over threads from order
+        # 128 (0.25 ms on one thread at 145-203, 2-65 ms on two shared cores).
+        solve = _schur_solver(H_FF, A_F)
+        if solve is not None:
+            blocks = _DiagonalAugmented(H_FF, A_F)
+            start = solve(rhs)
+            refined = _refine(blocks, blocks.absolute(), solve, rhs, start)
+            if refined is not None:
+                return refined[:k], refined[k:]
     if sparse:
         H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
         K = spa.bmat([[H, spa.csc_matrix(A_F).T], [spa.csc_matrix(A_F), None]], format="csc")
@@ -236,6 +272,39 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if not np.isfinite(sol).all():
         return None
     return sol[:k], sol[k:]
+
+
+def _schur_solver(h: np.ndarray, A_F: np.ndarray):
+    """rhs -> K^-1 rhs for K = [[diag(h), A_F'], [A_F, 0]], h > 0, by the Cholesky of S.
+
+    None when S = A_F diag(1/h) A_F' is numerically singular.
+    """
+    inv = 1.0 / h
+    reduced = factor_reduced(weighted_gram(A_F, inv), h.size)
+    if reduced is None:
+        return None
+    k = h.size
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        top = rhs[:k]
+        y = reduced.newton_step(A_F @ (inv * top) - rhs[k:])
+        return np.concatenate([inv * (top - A_F.T @ y), y])
+
+    return solve
+
+
+class _DiagonalAugmented:
+    """K = [[diag(h), A'], [A, 0]] as a product by blocks: no (k + m)^2 array."""
+
+    def __init__(self, h: np.ndarray, A: np.ndarray):
+        self.h, self.A = h, A
+
+    def __matmul__(self, v: np.ndarray) -> np.ndarray:
+        k = self.h.size
+        return np.concatenate([self.h * v[:k] + self.A.T @ v[k:], self.A @ v[:k]])
+
+    def absolute(self) -> _DiagonalAugmented:
+        return _DiagonalAugmented(np.abs(self.h), np.abs(self.A))
 
 
 def _lu_solver(K, sparse: bool):

@@ -413,7 +413,8 @@ def test_augmented_solve_refines_rows_beside_large_multipliers():
 
 def test_augmented_solve_with_a_diagonal_H_dense_and_sparse_agree(monkeypatch):
     # Up to DENSE_AUGMENTED_MAX rows a diagonal H_FF beside a dense A_F is
-    # factored by LAPACK (4-10x faster than SuperLU at 70-500); both refine.
+    # solved dense (through S here, k >= m; else LAPACK's LU), above by
+    # SuperLU; both refine to the same rows.
     from qpsolvers_partition import _kkt
 
     rng = np.random.default_rng(0)
@@ -427,6 +428,49 @@ def test_augmented_solve_with_a_diagonal_H_dense_and_sparse_agree(monkeypatch):
         assert np.abs(H * x + A.T @ y - top).max() <= 1e-12 * (1 + np.abs(A.T @ y).max())
         assert np.abs(A @ x - bottom).max() <= 1e-13 * (1 + (np.abs(A) @ np.abs(x)).max())
     assert np.abs(x1 - x2).max() <= 1e-10 * (1 + np.abs(x2).max())
+
+
+def test_augmented_solve_with_a_diagonal_H_goes_through_S_where_it_can(monkeypatch):
+    # No LU of order k + m (OpenBLAS splits it over threads from order 128):
+    # the Cholesky of S, refined on the augmented residual, to the same rows.
+    from qpsolvers_partition import _kkt
+
+    rng = np.random.default_rng(1)
+    k, m = 120, 71
+    H, A = 10.0 ** rng.uniform(-3, 3, k), rng.standard_normal((m, k))
+    top, bottom = rng.standard_normal(k), rng.standard_normal(m)
+    monkeypatch.setattr(_kkt, "_lu_solver", lambda K, sparse: pytest.fail("LU called"))
+    x, y = solve_augmented(H, A, top, bottom)
+    assert np.abs(H * x + A.T @ y - top).max() <= 1e-12 * (1 + np.abs(A.T @ y).max())
+    assert np.abs(A @ x - bottom).max() <= 1e-14 * (1 + (np.abs(A) @ np.abs(x)).max())
+    monkeypatch.undo()
+    monkeypatch.setattr(_kkt, "_schur_solver", lambda h, A_F: None)
+    lu_x, lu_y = solve_augmented(H, A, top, bottom)
+    assert np.abs(x - lu_x).max() <= 1e-10 * (1 + np.abs(lu_x).max())
+
+
+def test_augmented_solve_with_a_singular_S_falls_back():
+    # k >= m free variables but A_F of rank m - 1: S is singular, the
+    # consistent system still has its x_F (least squares).
+    rng = np.random.default_rng(2)
+    k, m = 30, 10
+    B = rng.standard_normal((m - 1, k))
+    A = np.vstack([B, B[0] + B[1]])
+    H = 10.0 ** rng.uniform(-1, 1, k)
+    x_true, y_true = rng.standard_normal(k), rng.standard_normal(m)
+    solved = solve_augmented(H, A, H * x_true + A.T @ y_true, A @ x_true)
+    assert solved is not None
+    assert np.abs(solved[0] - x_true).max() <= 1e-10
+
+
+@pytest.mark.parametrize("shape", [(71, 416), (30, 508), (200, 50)])
+def test_weighted_gram_in_blocks_matches_the_product(shape):
+    # Dense: in blocks of columns small enough for OpenBLAS's calling thread.
+    rng = np.random.default_rng(3)
+    A, w = rng.standard_normal(shape), rng.uniform(0.0, 2.0, shape[1])
+    S = weighted_gram(A, w)
+    exact = (A * w) @ A.T
+    assert np.abs(S - exact).max() <= 1e-13 * np.abs(exact).max()
 
 
 def test_small_sparse_definite_P_is_factored_dense():
