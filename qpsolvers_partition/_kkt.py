@@ -40,14 +40,18 @@ DRIFT_RATIO = 1e6
 SPARSE_MIN_ROWS = 500
 
 
-# Entries (rows^2 x columns) of the largest matrix product OpenBLAS runs on
-# the calling thread (measured, OpenBLAS 0.3.31: 71 rows x 60 columns on one
-# thread, x 100 on two). A product split over threads first wakes a sleeping
-# one: on 2 shared cores a 71 x 416 Gram product then took 3-24 ms, against
-# 0.15-0.25 ms in blocks this size.
-SERIAL_PRODUCT = 262_144
-# Fewer columns a block than this: a product too large to split.
+# OpenBLAS's gemm takes floor(M N K / 262,144) threads, at most one per core
+# (its SMP_THRESHOLD_MIN x GEMM_MULTITHREAD_THRESHOLD): a product of fewer
+# entries than this runs on the calling thread (numpy's OpenBLAS 0.3.31: 71
+# rows x 104 columns on one thread, x 105 on two). A split product first
+# wakes a sleeping thread: on 2 shared cores a 71 x 416 Gram product after a
+# pause took 3-24 ms as one call, 0.2-0.5 ms in blocks.
+SERIAL_PRODUCT = 524_288
+# Blocks of fewer columns, or more blocks, than these cost more than the
+# threads' wake-up (a review: 16-column blocks at 128 x 20,000, 30 ms
+# against 18 ms as one product): one product then.
 SERIAL_MIN_COLUMNS = 16
+SERIAL_MAX_BLOCKS = 16
 
 
 def weighted_gram(A, w: np.ndarray) -> np.ndarray:
@@ -58,8 +62,8 @@ def weighted_gram(A, w: np.ndarray) -> np.ndarray:
     if spa.issparse(A):
         return np.asarray((A.multiply(w) @ A.T).todense())
     m, n = A.shape
-    width = SERIAL_PRODUCT // max(m * m, 1)
-    if n <= width or width < SERIAL_MIN_COLUMNS:
+    width = (SERIAL_PRODUCT - 1) // max(m * m, 1)
+    if n <= width or width < SERIAL_MIN_COLUMNS or n > SERIAL_MAX_BLOCKS * width:
         return (A * w) @ A.T
     S = np.zeros((m, m))
     for j in range(0, n, width):
@@ -201,6 +205,14 @@ DENSE_AUGMENTED_MAX = 1000
 # of its largest, where 1e-8 gains 0.85 a step (CVXQP1_M); 1e-12 converges in
 # a few steps, unless its LU is too inaccurate, and then 1e-8 is the fallback.
 REFINE_EPS = (1e-12, 1e-8)
+# The polish through S (below): up to this many rows, where S's Cholesky runs
+# on the calling thread (OpenBLAS's dpotrf splits from order 100, measured)
+# and S costs less than the LU; and the rowwise residual its answer must
+# reach. Refinement from S stops on the normwise test, which large y meet
+# with rows of A x = b off by O(1) (a review: |y| ~ 1e15, rows nearly
+# dependent, 2.4 against 4.4e-15 from the LU).
+SCHUR_POLISH_MAX_ROWS = 100
+ROWWISE_TOL = 1e-14
 REFINE_STEPS = 50
 REFINE_TOL = 1e-14
 
@@ -228,18 +240,18 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     # LU 4-10x faster than SuperLU's overhead at 70-500, slower by 2600).
     small = H_FF.ndim == 1 and k + m <= DENSE_AUGMENTED_MAX
     sparse = spa.issparse(A_F) or spa.issparse(H_FF) or (H_FF.ndim == 1 and not small)
-    if small and not sparse and k >= m and (H_FF > 0.0).all():
-        # Through S = A_F H^-1 A_F', refined on the augmented residual: the
-        # accuracy of the augmented system where the refinement converges, and
-        # no LU of order k + m, which OpenBLAS splits over threads from order
-        # 128 (0.25 ms on one thread at 145-203, 2-65 ms on two shared cores).
+    if small and not sparse and m < SCHUR_POLISH_MAX_ROWS and k >= m and (H_FF > 0.0).all():
+        # Through S = A_F H^-1 A_F', refined on the augmented residual, and
+        # accepted only when every row meets its own terms to ROWWISE_TOL: no
+        # LU of order k + m, which OpenBLAS splits over threads from order 145
+        # (0.25 ms on one thread at 145-203, 2-65 ms on two shared cores).
         solve = _schur_solver(H_FF, A_F)
         if solve is not None:
-            blocks = _DiagonalAugmented(H_FF, A_F)
-            start = solve(rhs)
-            refined = _refine(blocks, blocks.absolute(), solve, rhs, start)
-            if refined is not None:
-                return refined[:k], refined[k:]
+            K = _DiagonalAugmented(H_FF, A_F)
+            absK = K.absolute()
+            sol = _refine(K, absK, solve, rhs, solve(rhs))
+            if sol is not None and _rowwise_error(K, absK, rhs, sol) <= ROWWISE_TOL:
+                return sol[:k], sol[k:]
     if sparse:
         H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
         K = spa.bmat([[H, spa.csc_matrix(A_F).T], [spa.csc_matrix(A_F), None]], format="csc")
@@ -272,6 +284,12 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if not np.isfinite(sol).all():
         return None
     return sol[:k], sol[k:]
+
+
+def _rowwise_error(K, absK, rhs: np.ndarray, sol: np.ndarray) -> float:
+    """max_i |K sol - rhs|_i / (|K||sol| + |rhs|)_i: each row against its own terms."""
+    size = np.maximum(absK @ np.abs(sol) + np.abs(rhs), np.finfo(float).tiny)
+    return float((np.abs(K @ sol - rhs) / size).max(initial=0.0))
 
 
 def _schur_solver(h: np.ndarray, A_F: np.ndarray):

@@ -41,11 +41,6 @@ cdef uint64_t MAGNITUDE = 0x7FFFFFFFFFFFFFFF
 # updates at 508 x 30 than 32 columns).
 cdef enum:
     CHUNK = 128
-# Largest update OpenBLAS keeps on the calling thread, and the fewest columns
-# an update takes even so (``_kkt.SERIAL_PRODUCT``, ``SERIAL_MIN_COLUMNS``).
-cdef enum:
-    SERIAL_PRODUCT = 262144
-    MIN_CHUNK = 16
 # Rows up to which S's updates are full matrix products, not rank-k updates
 # of its triangle: OpenBLAS's dsyrk is slow at these sizes (measured, one
 # core, 128 columns: 12.3 against 7.9 us at m = 30, 16.6 against 14.3 at
@@ -165,7 +160,7 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
     updates, and the same speed as a rebuild by matrix product.
     """
     cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
-    cdef int k_add = 0, k_drop = 0, chunk = _chunk(<int>m)
+    cdef int k_add = 0, k_drop = 0
     cdef double mass = 0.0, root
     cdef double* add = &buf[0]
     cdef double* drop = &buf[CHUNK * m]
@@ -179,7 +174,7 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
             for i in range(m):
                 add[k_add * m + i] = root * column[i]
             k_add += 1
-            if k_add == chunk:
+            if k_add == CHUNK:
                 _symmetric_update(S, add, k_add, 1.0)
                 k_add = 0
         else:
@@ -188,26 +183,12 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
                 drop[k_drop * m + i] = root * column[i]
                 mass += drop[k_drop * m + i] * drop[k_drop * m + i]
             k_drop += 1
-            if k_drop == chunk:
+            if k_drop == CHUNK:
                 _symmetric_update(S, drop, k_drop, -1.0)
                 k_drop = 0
     _symmetric_update(S, add, k_add, 1.0)
     _symmetric_update(S, drop, k_drop, -1.0)
     return mass
-
-
-cdef int _chunk(int m) noexcept nogil:
-    """Columns per update: ``CHUNK``, fewer where OpenBLAS would split the product.
-
-    Up to ``SERIAL_PRODUCT`` entries (m^2 x columns) it runs on the calling
-    thread (measured, OpenBLAS 0.3.31): at m = 71 a 128-column dsyrk took
-    31 us on two threads against 20 us on one, and a split product first
-    wakes a sleeping thread, which on shared cores costs milliseconds.
-    """
-    cdef int width = SERIAL_PRODUCT // (m * m) if m > 0 else CHUNK
-    if width >= CHUNK:
-        return CHUNK
-    return width if width >= MIN_CHUNK else MIN_CHUNK
 
 
 cdef void _symmetric_update(double[:, ::1] S, double* G, int k, double sign) noexcept nogil:

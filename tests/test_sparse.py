@@ -449,6 +449,31 @@ def test_augmented_solve_with_a_diagonal_H_goes_through_S_where_it_can(monkeypat
     assert np.abs(x - lu_x).max() <= 1e-10 * (1 + np.abs(lu_x).max())
 
 
+def test_augmented_solve_through_S_is_checked_row_by_row():
+    # Nearly dependent unit rows (a review's sweep): the refinement from S
+    # meets its normwise test with rows of A x = b off by 6e-3 of their
+    # terms (|y| ~ 1e14); the row test sends the system to the LU, whose
+    # refined rows meet theirs to rounding.
+    from qpsolvers_partition import _kkt
+
+    rng = np.random.default_rng(4131)
+    m = int(rng.integers(20, 200))
+    k = int(rng.integers(m + 1, min(1000 - m, 3 * m) + 1))
+    h = 10.0 ** rng.uniform(0, 0, k)
+    A = rng.standard_normal((m, k)) * 10.0 ** rng.uniform(-4, 4, k)
+    A[-1] = A[0] + A[1] + 1e-6 * rng.standard_normal(k) * np.abs(A[0]).max()
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    top, bottom = rng.standard_normal(k), rng.standard_normal(m)
+    assert m < _kkt.SCHUR_POLISH_MAX_ROWS
+    K, rhs = _kkt._DiagonalAugmented(h, A), np.concatenate([top, bottom])
+    solve = _kkt._schur_solver(h, A)
+    unchecked = _kkt._refine(K, K.absolute(), solve, rhs, solve(rhs))
+    assert _kkt._rowwise_error(K, K.absolute(), rhs, unchecked) > 1e-6
+    x, y = solve_augmented(h, A, top, bottom)
+    sol = np.concatenate([x, y])
+    assert _kkt._rowwise_error(K, K.absolute(), rhs, sol) <= _kkt.ROWWISE_TOL
+
+
 def test_augmented_solve_with_a_singular_S_falls_back():
     # k >= m free variables but A_F of rank m - 1: S is singular, the
     # consistent system still has its x_F (least squares).
@@ -463,7 +488,7 @@ def test_augmented_solve_with_a_singular_S_falls_back():
     assert np.abs(solved[0] - x_true).max() <= 1e-10
 
 
-@pytest.mark.parametrize("shape", [(71, 416), (30, 508), (200, 50)])
+@pytest.mark.parametrize("shape", [(71, 430), (60, 700), (30, 508), (200, 50)])
 def test_weighted_gram_in_blocks_matches_the_product(shape):
     # Dense: in blocks of columns small enough for OpenBLAS's calling thread.
     rng = np.random.default_rng(3)
