@@ -243,7 +243,7 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if small and not sparse and m < SCHUR_POLISH_MAX_ROWS and k >= m and (H_FF > 0.0).all():
         # Through S = A_F H^-1 A_F', refined on the augmented residual, and
         # accepted only when every row meets its own terms to ROWWISE_TOL: no
-        # LU of order k + m, which OpenBLAS splits over threads from order 145
+        # LU of order k + m, which OpenBLAS splits over threads from order 128-145
         # (0.25 ms on one thread at 145-203, 2-65 ms on two shared cores).
         solve = _schur_solver(H_FF, A_F)
         if solve is not None:
