@@ -205,6 +205,8 @@ DENSE_AUGMENTED_MAX = 1000
 # of its largest, where 1e-8 gains 0.85 a step (CVXQP1_M); 1e-12 converges in
 # a few steps, unless its LU is too inaccurate, and then 1e-8 is the fallback.
 REFINE_EPS = (1e-12, 1e-8)
+REFINE_STEPS = 50
+REFINE_TOL = 1e-14
 # The polish through S (below): up to this many rows, where S's Cholesky runs
 # on the calling thread (OpenBLAS's dpotrf splits from order 100, measured)
 # and S costs less than the LU; and the rowwise residual its answer must
@@ -213,8 +215,6 @@ REFINE_EPS = (1e-12, 1e-8)
 # dependent, 2.4 against 4.4e-15 from the LU).
 SCHUR_POLISH_MAX_ROWS = 100
 ROWWISE_TOL = 1e-14
-REFINE_STEPS = 50
-REFINE_TOL = 1e-14
 
 
 def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
@@ -224,15 +224,15 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     recovering x_F = -H_FF^{-1}(q_F + A_F'y) from large multipliers y loses
     digits to cancellation; the augmented system does neither. A positive
     diagonal H_FF beside a small dense A_F goes through S nonetheless, refined
-    on the augmented residual until that meets the LU path's test; otherwise
-    (and where that fails) an LU of the full matrix. ``H_FF`` is a
-    vector (diagonal) or a dense matrix. When A_F lacks full row rank (fewer
-    free variables than rows at a degenerate vertex) the matrix is singular
-    but the system may still be consistent: x_F is then unique and y is not,
-    and a least-squares solution is returned if it solves the system (dense;
-    for a sparse A_F with ``SPARSE_MIN_ROWS`` rows or more, the refined
-    solve from 0, which converges to the same minimum-norm solution in
-    O(nnz(factor)) memory). Returns None otherwise.
+    on the augmented residual, when that meets the LU path's test and every
+    row its own terms to ``ROWWISE_TOL``; otherwise an LU of the full matrix.
+    ``H_FF`` is a vector (diagonal) or a dense matrix. When A_F lacks full
+    row rank (fewer free variables than rows at a degenerate vertex) the
+    matrix is singular but the system may still be consistent: x_F is then
+    unique and y is not, and a least-squares solution is returned if it
+    solves the system (dense; for a sparse A_F with ``SPARSE_MIN_ROWS`` rows
+    or more, the refined solve from 0, which converges to the same
+    minimum-norm solution in O(nnz(factor)) memory). Returns None otherwise.
     """
     k, m = top.shape[0], bottom.shape[0]
     rhs = np.concatenate([top, bottom])
