@@ -460,6 +460,9 @@ def solve_dual(
     allowed_stalls = STALLS if cross_over else 1
     # The factor of the last Newton step and the free set it was built for.
     reduced, factored = None, None
+    # Whether the last step was a unit Newton step that kept the free set, and
+    # the last free set polished after one.
+    on_one_piece, polished_free = False, None
     # The iterate at index k is the point after k + 1 Newton steps.
     for k in range(max(steps - 1, 0), settings.max_iter + 1):
         abs_g = np.abs(it.g)
@@ -482,6 +485,19 @@ def solve_dual(
             return _result("optimal", dual, it, k, safeguards, residual=res)
         # After the convergence test: a converged iterate is returned.
         _deadline.check()
+        if on_one_piece and not np.array_equal(free, polished_free):
+            # Newton's unit step is exact on one quadratic piece: a residual
+            # left is rounding, as where the kernel stops (ROUNDING_ON_ONE_PIECE).
+            # The stall test below waits for three flat steps whose residual
+            # does not halve, and rounding noise reset it: at capacity, 71 x
+            # 416 poses took 7-32 more steps (1 ms each) on the final free set.
+            polished_free = free
+            polished = _polish(dual, it, settings)
+            if polished is not None:
+                safeguards.append("augmented_polish")
+                tol = dual.row_tolerance(polished.point.x, settings)
+                res = float((np.abs(polished.g) / tol).max()) if m else 0.0
+                return _result("optimal", dual, polished, k, safeguards, residual=res)
         size = float(np.abs(it.y).max())
         if previous is not None:
             last_free, last_res, last_value, last_size, last_y = previous
@@ -527,9 +543,15 @@ def solve_dual(
         d = reduced.newton_step(it.ascent)
         if not float(d @ it.ascent) > 0.0:
             break
+        start = it
         it, cert = _line_search(dual, it, d, safeguards, prox)
         if cert is not None:
             return _result("primal_infeasible", dual, it, k + 1, safeguards, certificate=cert)
+        on_one_piece = (
+            prox is None
+            and np.array_equal(it.point.partition.free, start.point.partition.free)
+            and np.array_equal(it.y, start.y + d)
+        )
         if prox is not None and np.abs(it.ascent).max() <= PROX_SOLVED * np.abs(it.g).max():
             # Subproblem solved: move the anchor (a proximal point step) and
             # trust the model more.

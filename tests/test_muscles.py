@@ -153,6 +153,29 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
     assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
 
 
+@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
+    # A full-body pose at capacity with random muscle weights (`python -m
+    # comparisons capacity`, problem 133): the kernel stops after a line
+    # search without increase, and the numpy iteration's unit Newton steps
+    # then keep the free set with a residual of rounding. Until session 13
+    # its stall test, reset by that rounding, took 17 more steps (1 ms each)
+    # before the polish; the polish now follows the first such step.
+    from comparisons.capacity import problems
+
+    (_, _, delta), problem = problems(3, 0)[133]
+    assert delta == 1e-6 and problem.A.shape == (71, 416)
+    lean = _record_compiled_steps(monkeypatch)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (handoff,) = lean
+    assert handoff.reason == "line search without increase"
+    assert "augmented_polish" in sol.extras["safeguards"]
+    assert sol.extras["iterations"] - handoff.steps <= 3
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+
+
 def _full_body_poses() -> list[dict]:
     """The bundled full-body poses with all 71 rows."""
     return [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
