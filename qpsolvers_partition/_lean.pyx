@@ -23,8 +23,8 @@ from libc.float cimport DBL_EPSILON
 from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
 from libc.string cimport memcpy
-from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk
-from scipy.linalg.cython_lapack cimport dpotf2, dpotrf, dpotrs
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsv
+from scipy.linalg.cython_lapack cimport dpotf2, dpotrf
 
 from time import perf_counter
 
@@ -322,9 +322,12 @@ cdef double _factor_shifted(double[:, ::1] S, double[:, ::1] L, double mu) noexc
 
 
 cdef void _solve(double[:, ::1] L, double[::1] g, double[::1] step) noexcept nogil:
-    cdef int m = <int>L.shape[0], one = 1, info = 0
+    # Two triangular solves of one vector (BLAS-2): LAPACK's dpotrs goes
+    # through dtrsm, whose packing copies cost a third of it at m = 71.
+    cdef int m = <int>L.shape[0], one = 1
     memcpy(&step[0], &g[0], m * sizeof(double))
-    dpotrs(b"U", &m, &one, &L[0, 0], &m, &step[0], &m, &info)
+    dtrsv(b"U", b"T", b"N", &m, &L[0, 0], &m, &step[0], &one)
+    dtrsv(b"U", b"N", b"N", &m, &L[0, 0], &m, &step[0], &one)
 
 
 def prepare(const double[:, ::1] A, const double[::1] b_in):

@@ -9,6 +9,7 @@ from comparisons.bench import at_capacity
 from comparisons.corpora.myosim import load_bundled
 from comparisons.corpora.synthetic import muscle_problem
 from qpsolvers_partition import COMPILED, _newton
+from qpsolvers_partition.partition_ import default_max_iter
 
 
 def as_problem(mp):
@@ -207,18 +208,22 @@ def _wide_at_capacity(seed: int) -> qpsolvers.Problem:
 
 
 def test_out_of_steps_the_exact_solves_still_run():
-    # 1248 dual steps (max_iter = 3n) without a stall, after the kernel's
-    # 500 (a review found it when the kernel's cap went from 50 to 500):
+    # All 200 dual steps (the default max_iter at n = 63) without a stall:
     # the crossover from the last point finds the solution, as after a
-    # stall. Under a budget (max_iter below 200) nothing runs after it.
-    problem = _wide_at_capacity(185)
+    # stall. A review found such problems when the kernel's cap went from 50
+    # to 500 steps (seed 185 then ran 1248 steps, 3n; since session 13's
+    # triangular solves it converges in 116: rounding decides the path).
+    # Under a budget (max_iter below 200) nothing runs after it.
+    problem = _wide_at_capacity(490)
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    assert sol.extras["iterations"] == 3 * problem.q.size
-    peer = qpsolvers.solve_problem(problem, solver="piqp", eps_abs=1e-10, eps_rel=1e-10)
+    assert sol.extras["iterations"] == default_max_iter(problem.q.size)
+    assert "crossover" in sol.extras["safeguards"]
+    # DAQP (active set, exact); PIQP at 1e-10 is 1e-7 above the optimum here.
+    peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
     assert peer.found
     peer_obj = 0.5 * peer.x @ (problem.P @ peer.x) + problem.q @ peer.x
-    assert abs(sol.obj - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
+    assert abs(sol.obj - peer_obj) <= 1e-10 * max(1.0, abs(peer_obj))
     budget = solve(problem, max_iter=150)
     assert not budget.found and budget.extras["status"] == "max_iter"
     assert "crossover" not in budget.extras["safeguards"]
