@@ -6,7 +6,8 @@ qpsolvers' ``Solution.duality_gap()`` sums terms as large as the objective in
 floating point. Where the objective is 1e7-1e8 (QGROW*, AUG2DQP) one unit in
 its last place is 1e-9 to 3e-8, so whether the gap passes an absolute 1e-9
 depends on how that sum rounds. Here the same terms, of the same returned
-doubles, are summed in exact rational arithmetic.
+doubles, are summed in exact rational arithmetic. A peer runs at the "high"
+settings of ``comparisons/solvers.py``, as in the benchmark.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import qpsolvers
 import scipy.sparse as spa
 
 from .corpora import maros
+from .solvers import HIGH, SETTINGS, settings_for
 
 
 def _dot(a, b) -> Fraction:
@@ -56,13 +58,19 @@ def main(argv=None) -> int:
         import qpsolvers_partition  # noqa: F401 - registers "partition"
     names = set(args.names.split(","))
     for bp in maros.load(max_n=100_000, names=names):
-        sol = qpsolvers.solve_problem(bp.problem, solver=args.solver)
+        # Peers at the benchmark's high settings, partition at its defaults.
+        high = args.solver != "partition" and args.solver in SETTINGS
+        kwargs = settings_for(args.solver, HIGH) if high else {}
+        sol = qpsolvers.solve_problem(bp.problem, solver=args.solver, **kwargs)
         if not sol.found:
             print(f"{bp.name}: not found")
             continue
+        # Some backends (PIQP among them) leave Solution.obj unset.
+        P, q, x = bp.problem.P, bp.problem.q, sol.x
+        objective = sol.obj if sol.obj is not None else 0.5 * x @ (P @ x) + q @ x
         print(
             f"{bp.name}: qpsolvers' gap {sol.duality_gap():.2e}, exact gap of the returned "
-            f"doubles {exact_gap(bp.problem, sol):.2e}, objective {sol.obj:.3e}"
+            f"doubles {exact_gap(bp.problem, sol):.2e}, objective {objective:.3e}"
         )
     return 0
 

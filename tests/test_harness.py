@@ -251,3 +251,14 @@ def test_capacity_command_solves_every_pose_at_capacity(capsys):
     assert capacity.main(["--draws", "1", "--solvers", "partition"]) == 0
     out = capsys.readouterr().out
     assert "partition  solved 49/49" in out
+
+
+@pytest.mark.skipif("piqp" not in qpsolvers.available_solvers, reason="PIQP not installed")
+def test_exact_gap_command_runs_a_peer_at_its_high_settings(capsys):
+    # PIQP leaves Solution.obj unset: the command printed None with a float
+    # format and failed until session 13.
+    from comparisons.exact_gap import main
+
+    assert main(["HS51", "--solver", "piqp"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("HS51: qpsolvers' gap") and "objective" in out
