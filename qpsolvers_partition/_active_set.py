@@ -144,9 +144,6 @@ class _Iterate:
     value: float
     ascent: np.ndarray
     objective: float
-    #: |y'b|, the size of the terms of d that cancel (c'x holds y'Ax): d's
-    #: rounding is eps times this, not times d.
-    scale: float = 0.0
 
 
 @dataclass
@@ -212,9 +209,8 @@ class DualProblem:
     def _iterate(self, y, c, point, prox) -> _Iterate:
         x = point.x
         g = self.A @ x - self.b
-        yb = float(y @ self.b)
-        value = self.curv.quadratic(x) + float(c @ x) - yb
-        return _reweigh(_Iterate(y, point, g, value, g, value, abs(yb)), prox)
+        value = self.curv.quadratic(x) + float(c @ x) - float(y @ self.b)
+        return _reweigh(_Iterate(y, point, g, value, g, value), prox)
 
     def tolerance_floor(self, settings: Settings) -> np.ndarray:
         """Absolute part of the row tolerance, in the scaled rows."""
@@ -320,13 +316,10 @@ def _sufficient_increase(it: _Iterate, trial: _Iterate, s0: float, s1: float) ->
 
     Near the solution the change in d drowns in the rounding of d itself;
     there the trapezoid (s0 + s1) / 2, exact on one quadratic piece, stands in
-    for the change. That rounding is eps times the largest of d's terms: c'x
-    and y'b cancel (at the edge of capacity d = 9.8e3 from terms of 3e6, and
-    two ways of summing them gave changes of -1.4e-9 and -2.8e-9), so the
-    window is relative to |y'b| as well as to d.
+    for the change.
     """
     change = trial.objective - it.objective
-    if abs(change) <= 1e3 * np.finfo(float).eps * max(abs(it.objective), it.scale):
+    if abs(change) <= 1e3 * np.finfo(float).eps * abs(it.objective):
         change = 0.5 * (s0 + s1)
     return change >= ARMIJO * s0
 
@@ -349,7 +342,7 @@ def _bracketed(dual, it, d, lo, hi, s0, safeguards, prox):
         if abs(sc) <= 1e-3 * s0:
             return c if c.objective >= it.objective else best
         if sc > 0:
-            ta, sa, a = t, sc, c
+            ta, sa = t, sc
             if side == 1:
                 sb *= 0.5
             side = 1
@@ -360,11 +353,6 @@ def _bracketed(dual, it, d, lo, hi, s0, safeguards, prox):
             side = -1
         if tb - ta <= 1e-15 * tb:
             break
-    if best is it and ta > 0.0 and sa > 0.0:
-        # No value above d's at 0 to rounding, but the slope is positive at
-        # ta: d is concave, so it rises on [0, ta] (by at least ta sa). At the
-        # edge of capacity such a step (t = 2e-9) led on to real increases.
-        return a
     return best
 
 
@@ -688,11 +676,12 @@ def _reweigh(it: _Iterate, prox: Proximal | None) -> _Iterate:
     if prox is None:
         if it.ascent is it.g:
             return it
-        return _Iterate(it.y, it.point, it.g, it.value, it.g, it.value, it.scale)
+        return _Iterate(it.y, it.point, it.g, it.value, it.g, it.value)
     r = it.y - prox.anchor
     ascent = it.g - prox.mu * r
-    objective = it.value - 0.5 * prox.mu * float(r @ r)
-    return _Iterate(it.y, it.point, it.g, it.value, ascent, objective, it.scale)
+    return _Iterate(
+        it.y, it.point, it.g, it.value, ascent, it.value - 0.5 * prox.mu * float(r @ r)
+    )
 
 
 def _certificate(dual: DualProblem, it: _Iterate, *steps: np.ndarray) -> np.ndarray | None:

@@ -441,9 +441,7 @@ cdef bint _illinois(const double[::1] c0, const double[::1] w, const double[::1]
 
     Whether a point above obj0 (the value at t = 0) was found, its t in
     ``t_out``: the root to 1e-3 of s0, or else the best point tried
-    (``best_t``, ``best_v`` to start: the bracket's lower end), or else the
-    bracket's lower end if its slope is positive there: d is concave, so it
-    rises on [0, ta] even where rounding hides the rise in its values.
+    (``best_t``, ``best_v`` to start: the bracket's lower end).
     """
     cdef int e, side = 0
     cdef double t, v, sc
@@ -475,11 +473,6 @@ cdef bint _illinois(const double[::1] c0, const double[::1] w, const double[::1]
             break
     if best_t > 0.0 and best_v > obj0:
         t_out[0] = best_t
-        return True
-    if ta > 0.0 and sa > 0.0:
-        # No value above obj0 to rounding, but the slope is positive at ta:
-        # d is concave, so it rises on [0, ta] (by at least ta sa).
-        t_out[0] = ta
         return True
     return False
 
@@ -773,7 +766,7 @@ def newton_loop(
                         t = ta
             else:
                 change = new_obj - obj
-                if fabs(change) <= 1e3 * eps * _larger(fabs(obj), fabs(_dot(y, b))):
+                if fabs(change) <= 1e3 * eps * fabs(obj):
                     change = 0.5 * (s0 + s1)
                 ok = change >= armijo * s0
                 if not ok:

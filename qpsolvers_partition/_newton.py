@@ -214,7 +214,7 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
         new_value = 0.5 * float(x @ (p * x)) + float(c @ x) - float(y_new @ b)
         s0 = float(step @ g0)
         s1 = float(step @ g)
-        if not _accepted(value, new_value, s0, s1, abs(float(y @ b))):
+        if not _accepted(value, new_value, s0, s1):
             return Handoff(y, k - 1, [])
         new_free = (u >= lb) & (u <= ub)
         if pinned is not None:
@@ -230,20 +230,19 @@ def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int
     return Handoff(y, max_steps, [])
 
 
-def _accepted(value, new_value, s0: float, s1: float, scale: float) -> bool:
+def _accepted(value, new_value, s0: float, s1: float) -> bool:
     """The unit step's line-search test, as the globalised iteration applies it.
 
     ``value`` is None for the first step, which goes from a partition's KKT
     point rather than from x(y): like the globalised iteration's first step,
-    it is taken whatever its length. ``scale`` is |y'b| at the start, the
-    size of the terms of d that cancel (``_active_set._sufficient_increase``).
+    it is taken whatever its length.
     """
     if value is None:
         return True
     if s1 >= 0.0:
         return s1 <= LINEAR * s0
     change = new_value - value
-    if abs(change) <= 1e3 * np.finfo(float).eps * max(abs(value), scale):
+    if abs(change) <= 1e3 * np.finfo(float).eps * abs(value):
         change = 0.5 * (s0 + s1)
     return change >= ARMIJO * s0
 

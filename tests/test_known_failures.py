@@ -66,17 +66,20 @@ def test_wide_curvature_solved_by_a_fallback(seed, safeguard):
         assert abs(objective - peer_objective) <= 1e-9 * max(1.0, abs(peer_objective))
 
 
-def test_a_lowered_max_iter_is_a_budget(monkeypatch):
-    # Below its default, max_iter is the caller's budget: no last resort
-    # where the dual iteration runs out (a stall before it still gets the
-    # crossover: test_muscles.test_a_budget_still_crosses_over_after_a_stall;
-    # seed 55 here did until session 13, and now runs out too).
+@pytest.mark.parametrize("seed", [2, 55])
+def test_a_lowered_max_iter_is_a_budget(seed, monkeypatch):
+    # Below its default, max_iter is the caller's budget: no last resort,
+    # whether the dual iteration runs out (seed 2) or stalls before (seed
+    # 55, which the stalled iteration's crossover solves since session 12).
     def last_resort(*args):
         raise AssertionError("the augmented Lagrangian ran")
 
     monkeypatch.setattr(partition_, "solve_alm", last_resort)
-    sol = solve(wide_curvature_problem(2), max_iter=150)
-    assert not sol.found and sol.extras["status"] == "max_iter"
+    sol = solve(wide_curvature_problem(seed), max_iter=150)
+    if seed == 2:
+        assert not sol.found and sol.extras["status"] == "max_iter"
+    else:
+        assert sol.found and "crossover" in sol.extras["safeguards"]
 
 
 @pytest.mark.parametrize("seed, safeguard", [(2, "primal_repair"), (36, "alm")])

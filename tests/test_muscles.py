@@ -9,7 +9,6 @@ from comparisons.bench import at_capacity
 from comparisons.corpora.myosim import load_bundled
 from comparisons.corpora.synthetic import muscle_problem
 from qpsolvers_partition import COMPILED, _newton
-from qpsolvers_partition._validation import normalize
 from qpsolvers_partition.partition_ import default_max_iter
 
 
@@ -75,7 +74,7 @@ def test_torques_at_the_edge_of_capacity(seed):
     _assert_piqp_objective(problem, sol.obj)
 
 
-@pytest.mark.parametrize("seed", [71, 91, 104, 167, 170])
+@pytest.mark.parametrize("seed", [31, 71, 110, 167, 170])
 def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     # The dual iteration stalls one bound from the exact partition (44 free
     # variables for 45 rows at seed 104, so no solution on it); the
@@ -83,10 +82,7 @@ def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     # solve that meets tol (the right one: 20th weakest at seed 104, 18th
     # by the residual at the least-squares point at 71, 29th by the
     # residual at the point at 116). Since session 12 the compiled steps go
-    # on to 500, and 116 ends at the exact partition's polish; since session
-    # 13 (the kernel goes on past a line search without increase where the
-    # slope is still positive) 31 and 110 end there too, and 91 and 104 stall
-    # one bound off again.
+    # on to 500, and 104 and 116 end at the exact partition's polish.
     problem = edge_load_problem(seed)
     sol = solve(problem)
     assert sol.found and "crossover" in sol.extras["safeguards"]
@@ -159,52 +155,26 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
-def test_a_unit_step_on_one_piece_is_polished(monkeypatch):
-    # Edge seed 93: the kernel runs its 500 steps, and the numpy iteration's
-    # unit Newton steps then keep the free set with a residual of rounding.
-    # Until session 13 its stall test, reset by that rounding, took 30 more
-    # steps (1 ms each) before the polish; the polish now follows the first
-    # such step (7 steps after the kernel's).
-    problem = edge_load_problem(93)
+def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
+    # A full-body pose at capacity with random muscle weights (`python -m
+    # comparisons capacity`, problem 133): the kernel stops after a line
+    # search without increase, and the numpy iteration's unit Newton steps
+    # then keep the free set with a residual of rounding. Until session 13
+    # its stall test, reset by that rounding, took 17 more steps (1 ms each)
+    # before the polish; the polish now follows the first such step.
+    from comparisons.capacity import problems
+
+    (_, _, delta), problem = problems(3, 0)[133]
+    assert delta == 1e-6 and problem.A.shape == (71, 416)
     lean = _record_compiled_steps(monkeypatch)
     sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-11
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
     (handoff,) = lean
-    assert isinstance(handoff, _newton.Handoff) and handoff.steps == _newton.MAX_STEPS
+    assert handoff.reason == "line search without increase"
     assert "augmented_polish" in sol.extras["safeguards"]
-    assert sol.extras["iterations"] - handoff.steps <= 12
-    _assert_piqp_objective(problem, sol.obj)
-
-
-@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
-def test_the_kernel_goes_on_where_the_slope_is_still_positive():
-    # Edge of capacity: where no trial point's value rises above the start's
-    # to rounding (terms of 3e6 cancelling in d = 1e4) but the slope is
-    # positive at the bracket's lower end, d rises there (it is concave).
-    # Until session 13 the kernel stopped there on 60 of edge seeds 0-99,
-    # and the numpy iteration took 39 steps each on average (1 ms a step).
-    stops = []
-    for seed in range(20):
-        qp = normalize(*edge_load_problem(seed).unpack())
-        lean = _newton.compiled_steps(qp, 1e-12, 0.0, None, 3000)
-        if isinstance(lean, _newton.Handoff):
-            stops.append(lean.reason)
-    assert stops.count("line search without increase") <= 2
-
-
-@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
-def test_a_budget_still_crosses_over_after_a_stall(monkeypatch):
-    # Below its default, max_iter is the caller's budget: no augmented
-    # Lagrangian after it, but a stall before it still gets the crossover.
-    from qpsolvers_partition import partition_
-
-    def last_resort(*args):
-        raise AssertionError("the augmented Lagrangian ran")
-
-    monkeypatch.setattr(partition_, "solve_alm", last_resort)
-    sol = solve(_wide_at_capacity(44), max_iter=150)
-    assert sol.found and "crossover" in sol.extras["safeguards"]
-    assert sol.extras["iterations"] < 150
+    assert sol.extras["iterations"] - handoff.steps <= 3
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
 
 
 def _full_body_poses() -> list[dict]:
@@ -241,11 +211,10 @@ def test_out_of_steps_the_exact_solves_still_run():
     # All 200 dual steps (the default max_iter at n = 63) without a stall:
     # the crossover from the last point finds the solution, as after a
     # stall. A review found such problems when the kernel's cap went from 50
-    # to 500 steps (seed 185 then ran 1248 steps, 3n; in session 13 it
-    # converges in 116, and seed 490, taken next, in 177: rounding and the
-    # kernel's line search decide the path). Under a budget (max_iter below
-    # 200) nothing runs after it.
-    problem = _wide_at_capacity(346)
+    # to 500 steps (seed 185 then ran 1248 steps, 3n; since session 13's
+    # triangular solves it converges in 116: rounding decides the path).
+    # Under a budget (max_iter below 200) nothing runs after it.
+    problem = _wide_at_capacity(490)
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
     assert sol.extras["iterations"] == default_max_iter(problem.q.size)
