@@ -449,12 +449,9 @@ def solve_dual(
         # noise of the residual kept resetting it: full-body muscle problems
         # at the edge of capacity (71 x 416) then took 10-26 more steps,
         # 1 ms each, on the exact partition.
-        polished = _polish(dual, it, settings)
+        polished = _polished_result(dual, it, settings, steps - 1, safeguards)
         if polished is not None:
-            safeguards.append("augmented_polish")
-            tol = dual.row_tolerance(polished.point.x, settings)
-            res = float((np.abs(polished.g) / tol).max()) if m else 0.0
-            return _result("optimal", dual, polished, steps - 1, safeguards, residual=res)
+            return polished
     previous = None
     stalls, stalled = 0, 0
     allowed_stalls = STALLS if cross_over else 1
@@ -492,12 +489,9 @@ def solve_dual(
             # does not halve, and rounding noise reset it: at capacity, 71 x
             # 416 poses took 7-32 more steps (1 ms each) on the final free set.
             polished_free = free
-            polished = _polish(dual, it, settings)
+            polished = _polished_result(dual, it, settings, k, safeguards)
             if polished is not None:
-                safeguards.append("augmented_polish")
-                tol = dual.row_tolerance(polished.point.x, settings)
-                res = float((np.abs(polished.g) / tol).max()) if m else 0.0
-                return _result("optimal", dual, polished, k, safeguards, residual=res)
+                return polished
         size = float(np.abs(it.y).max())
         if previous is not None:
             last_free, last_res, last_value, last_size, last_y = previous
@@ -595,6 +589,17 @@ def solve_dual(
             safeguards = sorted(set(safeguards) | set(labels))
             return Result("optimal", x, y, k, part, safeguards, residual=res)
     return _result("max_iter" if ran_out else "stalled", dual, it, k, safeguards, residual=res)
+
+
+def _polished_result(dual: DualProblem, it: _Iterate, settings: Settings, k: int, safeguards):
+    """The optimal result of the polish of it's partition, with its own residual, or None."""
+    polished = _polish(dual, it, settings)
+    if polished is None:
+        return None
+    safeguards.append("augmented_polish")
+    tol = dual.row_tolerance(polished.point.x, settings)
+    res = float((np.abs(polished.g) / tol).max()) if dual.qp.m else 0.0
+    return _result("optimal", dual, polished, k, safeguards, residual=res)
 
 
 def _refinement_factor(S, free_count: int):

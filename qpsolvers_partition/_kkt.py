@@ -248,9 +248,8 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
         solve = _schur_solver(H_FF, A_F)
         if solve is not None:
             K = _DiagonalAugmented(H_FF, A_F)
-            absK = K.absolute()
-            sol = _refine(K, absK, solve, rhs, solve(rhs))
-            if sol is not None and _rowwise_error(K, absK, rhs, sol) <= ROWWISE_TOL:
+            sol = _refine(K, K.absolute(), solve, rhs, solve(rhs), rowwise_tol=ROWWISE_TOL)
+            if sol is not None:
                 return sol[:k], sol[k:]
     if sparse:
         H = spa.diags(H_FF) if H_FF.ndim == 1 else spa.csc_matrix(H_FF)
@@ -284,12 +283,6 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if not np.isfinite(sol).all():
         return None
     return sol[:k], sol[k:]
-
-
-def _rowwise_error(K, absK, rhs: np.ndarray, sol: np.ndarray) -> float:
-    """max_i |K sol - rhs|_i / (|K||sol| + |rhs|)_i: each row against its own terms."""
-    size = np.maximum(absK @ np.abs(sol) + np.abs(rhs), np.finfo(float).tiny)
-    return float((np.abs(K @ sol - rhs) / size).max(initial=0.0))
 
 
 def _schur_solver(h: np.ndarray, A_F: np.ndarray):
@@ -369,8 +362,14 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     return None
 
 
-def _refine(K, absK, solve, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | None:
-    """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1."""
+def _refine(
+    K, absK, solve, rhs: np.ndarray, start: np.ndarray, rowwise_tol: float = np.inf
+) -> np.ndarray | None:
+    """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1.
+
+    The best iterate, once it meets ``REFINE_TOL`` normwise and every row
+    its own terms to ``rowwise_tol``; else None.
+    """
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
     for _ in range(REFINE_STEPS):
         residual = rhs - K @ sol
@@ -391,7 +390,9 @@ def _refine(K, absK, solve, rhs: np.ndarray, start: np.ndarray) -> np.ndarray | 
         sol = sol + solve(residual)
         if not np.isfinite(sol).all():
             break
-    return best if best is not None and best_error[0] == 0.0 else None
+    if best is None or best_error[0] > 0.0 or best_error[1] > rowwise_tol:
+        return None
+    return best
 
 
 def clip_to_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:

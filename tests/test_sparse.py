@@ -466,12 +466,16 @@ def test_augmented_solve_through_S_is_checked_row_by_row():
     top, bottom = rng.standard_normal(k), rng.standard_normal(m)
     assert m < _kkt.SCHUR_POLISH_MAX_ROWS
     K, rhs = _kkt._DiagonalAugmented(h, A), np.concatenate([top, bottom])
+
+    def rowwise(sol):
+        size = np.maximum(K.absolute() @ np.abs(sol) + np.abs(rhs), np.finfo(float).tiny)
+        return float((np.abs(K @ sol - rhs) / size).max())
+
     solve = _kkt._schur_solver(h, A)
     unchecked = _kkt._refine(K, K.absolute(), solve, rhs, solve(rhs))
-    assert _kkt._rowwise_error(K, K.absolute(), rhs, unchecked) > 1e-6
+    assert rowwise(unchecked) > 1e-6
     x, y = solve_augmented(h, A, top, bottom)
-    sol = np.concatenate([x, y])
-    assert _kkt._rowwise_error(K, K.absolute(), rhs, sol) <= _kkt.ROWWISE_TOL
+    assert rowwise(np.concatenate([x, y])) <= _kkt.ROWWISE_TOL
 
 
 def test_augmented_solve_with_a_singular_S_falls_back():
