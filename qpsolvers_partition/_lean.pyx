@@ -59,6 +59,13 @@ cdef enum:
 # m = 128 the blocked one wins).
 cdef enum:
     UNBLOCKED_MAX = 112
+# Growth of the proximal weight when a proximal step finds no increase (a
+# retry from the same point, up to prox_start times S's largest diagonal entry).
+cdef double RETRY_GROWTH = 100.0
+
+
+cdef inline double _smaller(double a, double b) noexcept nogil:
+    return a if a < b else b
 
 
 cdef inline double _larger(double a, double b) noexcept nogil:
@@ -617,7 +624,11 @@ def newton_loop(
     (``prox_start`` times the largest diagonal entry of S at first) and moves
     the anchor, dividing mu by 10, whenever |ascent| <= ``prox_solved`` |g|.
     A nearly linear piece gets a longer step (geometric extension, then
-    Illinois), as in the globalised iteration. A nearly linear piece whose
+    Illinois), as in the globalised iteration. A proximal step whose line
+    search finds no increase, though it predicted one above d's rounding, is
+    retried from the same point with mu 100 times larger (anchored there),
+    up to ``prox_start`` times S's largest diagonal entry. A nearly linear
+    piece whose
     step proves infeasibility, a line search without increase, a Newton
     step on one piece that leaves a residual (rounding) or ``max_steps``
     stop the loop.
@@ -629,12 +640,15 @@ def newton_loop(
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
-    searched, singular, mu, anchor, stop, extended)``, ``lower`` and ``upper`` the
+    searched, singular, mu, anchor, stop, extended, retries)``, ``lower`` and ``upper`` the
     partition of x as uint8 masks; when not converged only ``steps``,
     ``y``, ``mu`` and ``anchor`` are meaningful (the last accepted point, and
-    the proximal term in force there: mu = 0 when none). ``searched``,
+    the proximal term there: mu = 0 when none, else the smallest mu of the
+    proximal episode, not a retry's larger one). ``searched``,
     ``singular``, ``extended``: whether a line search ran, whether S was
-    singular at some step, whether a step was extended past its unit length.
+    singular at some step, whether a step was extended past its unit length;
+    ``retries``: how many proximal steps were retried. ``steps`` counts the
+    loop's passes up to the last accepted step, retries included.
     """
     cdef int m = <int>As.shape[0], n = <int>As.shape[1]
     cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0
@@ -649,6 +663,13 @@ def newton_loop(
     cdef bint extended = False, bracketed
     cdef double va
     cdef bint late = False
+    # The smallest proximal weight of the current proximal episode, which a
+    # handoff passes on: a retry's larger weight (below) is the kernel's
+    # safeguard, in force until solved subproblems bring it down again.
+    # Handed on, it made the globalised iteration crawl: two wide-curvature
+    # problems 1e-9 inside capacity went from optimal to stalled and max_iter.
+    cdef double mu_low = 0.0
+    cdef int retries = 0
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
     work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m + 2 * n)
@@ -806,8 +827,30 @@ def newton_loop(
                 if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
                     converged = True
                     break
+            if (not ok and prox and s1 < 0.0 and s0 > 1e3 * eps * fabs(obj)
+                    and mu < prox_start * _scale_of(S)):
+                # A proximal step whose increase drowns in the rounding of d:
+                # with mu tiny the step runs far along the null space of S,
+                # where variables about to leave their bounds bend d within a
+                # rounding-sized stretch. A stronger proximal term anchored
+                # here gives a shorter step that the slopes can judge
+                # (Levenberg-Marquardt's rule); y has not moved.
+                for i in range(m):
+                    asc[i] += mu * (y[i] - anchor[i])
+                obj += _penalty(y, anchor, mu)
+                memcpy(&anchor[0], &y[0], m * sizeof(double))
+                mu = _smaller(RETRY_GROWTH * mu, prox_start * _scale_of(S))
+                memcpy(&c[0], &c0[0], n * sizeof(double))
+                _factor_shifted(S, L, mu)
+                _solve(L, asc, step)
+                if not _dot(step, asc) > 0.0:
+                    stop = 5
+                    break
+                retries += 1
+                k += 1
+                continue
             if not ok:
-                steps = k - 1
+                # steps is that of the last accepted step (retries count).
                 stop = 1 if s1 >= 0.0 else 2
                 break
             first = 0
@@ -853,6 +896,7 @@ def newton_loop(
                     # 0 and the objective d itself), trust the model more.
                     obj += _penalty(y, anchor, mu)
                     mu *= 0.1
+                    mu_low = _smaller(mu_low, mu)
                     memcpy(&anchor[0], &y[0], m * sizeof(double))
             if changed > 0:
                 # Updates of S by the changed columns, or a rebuild from its
@@ -885,6 +929,7 @@ def newton_loop(
                 if not prox:
                     prox = True
                     mu = prox_start * _scale_of(S)
+                    mu_low = mu
                     memcpy(&anchor[0], &y[0], m * sizeof(double))
                 _factor_shifted(S, L, mu)
             for i in range(m):
@@ -908,7 +953,8 @@ def newton_loop(
     return (converged, steps, work_arr[o:o + m], work_arr[0:n],
             flags_arr[n:2 * n], flags_arr[2 * n:3 * n], work_arr[o + 2 * m:o + 3 * m],
             work_arr[o + 6 * m:o + 7 * m], work_arr[2 * n:3 * n], residual, searched, singular,
-            mu if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop], extended)
+            mu_low if prox else 0.0, work_arr[o + 5 * m:o + 6 * m], STOPS[stop], extended,
+            retries)
 
 
 def kkt_diagonal(

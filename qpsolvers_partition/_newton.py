@@ -76,11 +76,15 @@ class Handoff:
     y: np.ndarray
     steps: int
     safeguards: list
-    #: The proximal term in force at y, mu/2 |y - anchor|^2 (mu = 0: none).
+    #: The proximal term to go on with at y, mu/2 |y - anchor|^2 (mu = 0:
+    #: none): the smallest mu of the kernel's proximal episode, not the
+    #: larger one of a retried step (``_lean.newton_loop``).
     mu: float = 0.0
     anchor: np.ndarray | None = None
-    #: Why the lean loop stopped (for diagnosis).
+    #: Why the lean loop stopped, and how many proximal steps it retried
+    #: with a larger mu (for diagnosis).
     reason: str = ""
+    retries: int = 0
 
 
 @dataclass
@@ -139,6 +143,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         anchor,
         stop,
         extended,
+        retries,
     ) = _lean.newton_loop(
         As,
         rows,
@@ -169,7 +174,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
     if converged:
         partition = Partition(lower.view(bool), upper.view(bool))
         return Converged(y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
-    return Handoff(y, steps, safeguards, mu, anchor, stop)
+    return Handoff(y, steps, safeguards, mu, anchor, stop, retries)
 
 
 def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int):

@@ -177,6 +177,51 @@ def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
     assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
 
 
+@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+def test_at_capacity_a_proximal_step_without_increase_is_retried(monkeypatch):
+    # Capacity problem 145 (random muscle weights, 1e-6 inside capacity):
+    # fewer muscles are free than there are torques for most steps, so S is
+    # singular and the steps are proximal. With mu down to 1e-10 of S the
+    # step ran far along S's null space, where muscles about to leave their
+    # bounds bend d within a rounding-sized stretch, and its line search
+    # found no increase. Until session 14 the kernel stopped there after 76
+    # steps and the numpy iteration took 22 more (1 ms each); the kernel now
+    # retries with a 100x stronger proximal term and reaches the final
+    # partition itself.
+    from comparisons.capacity import problems
+
+    (_, _, delta), problem = problems(3, 0)[145]
+    assert delta == 1e-6 and problem.A.shape == (71, 416)
+    lean = _record_compiled_steps(monkeypatch)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (handoff,) = lean
+    assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.retries > 0
+    assert sol.extras["iterations"] == handoff.steps - 1
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+
+
+@pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+@pytest.mark.parametrize("seed", [128, 153])
+def test_after_retries_the_kernel_hands_on_the_smaller_proximal_weight(monkeypatch, seed):
+    # Wide curvatures at capacity, 1e-9 inside a vertex of what the muscles
+    # can produce: the kernel retried proximal steps (above) and then
+    # stopped after a line search without increase. Handed the retries'
+    # 1e5 times larger mu, the numpy iteration crawled to a stall (seed
+    # 128) and to max_iter (153); with the episode's smallest it goes on to
+    # the crossover, as before the retries existed (session 13's code).
+    problem = _wide_at_capacity_inside(seed)
+    lean = _record_compiled_steps(monkeypatch)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (handoff,) = lean
+    assert handoff.reason == "line search without increase" and handoff.retries > 0
+    assert 0.0 < handoff.mu
+    # Not DAQP: at its tight tolerance it leaves the box by 4e-8 on seed 153.
+    _assert_piqp_objective(problem, sol.obj)
+
+
 def _full_body_poses() -> list[dict]:
     """The bundled full-body poses with all 71 rows."""
     return [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
@@ -205,6 +250,16 @@ def _wide_at_capacity(seed: int) -> qpsolvers.Problem:
     p = 10.0 ** rng.uniform(-3, 3, n)
     q = rng.standard_normal(n) * float(rng.choice([0, 0.01, 1, 100]))
     return qpsolvers.Problem(np.diag(p), q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
+
+
+def _wide_at_capacity_inside(seed: int) -> qpsolvers.Problem:
+    """``_wide_at_capacity`` with b = A x, x 1e-9 of the box inside a random vertex."""
+    base = _wide_at_capacity(seed)
+    rng = np.random.default_rng(4300 + seed)
+    w = rng.standard_normal(base.A.shape[0])
+    vertex = np.where(base.A.T @ w > 0, base.ub, base.lb)
+    x = (1 - 1e-9) * vertex + 1e-9 * np.clip(rng.uniform(0, 1, vertex.size), base.lb, base.ub)
+    return qpsolvers.Problem(base.P, base.q, A=base.A, b=base.A @ x, lb=base.lb, ub=base.ub)
 
 
 def test_out_of_steps_the_exact_solves_still_run():
