@@ -123,15 +123,11 @@ def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
     # session 12 the kernel stopped at 50 steps, and the numpy iteration's
     # stall test, reset by the residual's rounding noise, took 10-26 more.
     problem = at_capacity(_full_body_poses()[2], 1e-6, 2)
-    lean = _record_compiled_steps(monkeypatch)
-    sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    (handoff,) = lean
+    sol, handoff = _solve_recording(monkeypatch, problem)
     assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.steps > 50
     assert "augmented_polish" in sol.extras["safeguards"]
     assert sol.extras["iterations"] == handoff.steps - 1
-    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
-    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+    _assert_daqp_x(problem, sol)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
@@ -144,14 +140,10 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
     base = at_capacity(body[21 % len(body)], 1e-6, 21)
     p = 10.0 ** np.random.default_rng(21).uniform(-1, 1, base.q.size)
     problem = qpsolvers.Problem(np.diag(p), base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
-    lean = _record_compiled_steps(monkeypatch)
-    sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    (result,) = lean
+    sol, result = _solve_recording(monkeypatch, problem)
     assert isinstance(result, _newton.Converged) and "extended_step" in result.safeguards
     assert "extended_step" in sol.extras["safeguards"]
-    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
-    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+    _assert_daqp_x(problem, sol)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
@@ -162,19 +154,12 @@ def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
     # then keep the free set with a residual of rounding. Until session 13
     # its stall test, reset by that rounding, took 17 more steps (1 ms each)
     # before the polish; the polish now follows the first such step.
-    from comparisons.capacity import problems
-
-    (_, _, delta), problem = problems(3, 0)[133]
-    assert delta == 1e-6 and problem.A.shape == (71, 416)
-    lean = _record_compiled_steps(monkeypatch)
-    sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    (handoff,) = lean
+    problem = _sweep_problem(133)
+    sol, handoff = _solve_recording(monkeypatch, problem)
     assert handoff.reason == "line search without increase"
     assert "augmented_polish" in sol.extras["safeguards"]
     assert sol.extras["iterations"] - handoff.steps <= 3
-    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
-    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+    _assert_daqp_x(problem, sol)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
@@ -188,18 +173,11 @@ def test_at_capacity_a_proximal_step_without_increase_is_retried(monkeypatch):
     # steps and the numpy iteration took 22 more (1 ms each); the kernel now
     # retries with a 100x stronger proximal term and reaches the final
     # partition itself.
-    from comparisons.capacity import problems
-
-    (_, _, delta), problem = problems(3, 0)[145]
-    assert delta == 1e-6 and problem.A.shape == (71, 416)
-    lean = _record_compiled_steps(monkeypatch)
-    sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    (handoff,) = lean
+    problem = _sweep_problem(145)
+    sol, handoff = _solve_recording(monkeypatch, problem)
     assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.retries > 0
     assert sol.extras["iterations"] == handoff.steps - 1
-    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
-    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+    _assert_daqp_x(problem, sol)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
@@ -212,19 +190,40 @@ def test_after_retries_the_kernel_hands_on_the_smaller_proximal_weight(monkeypat
     # 128) and to max_iter (153); with the episode's smallest it goes on to
     # the crossover, as before the retries existed (session 13's code).
     problem = _wide_at_capacity_inside(seed)
-    lean = _record_compiled_steps(monkeypatch)
-    sol = solve(problem)
-    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
-    (handoff,) = lean
+    sol, handoff = _solve_recording(monkeypatch, problem)
     assert handoff.reason == "line search without increase" and handoff.retries > 0
     assert 0.0 < handoff.mu
     # Not DAQP: at its tight tolerance it leaves the box by 4e-8 on seed 153.
     _assert_piqp_objective(problem, sol.obj)
 
 
+def _sweep_problem(index: int) -> qpsolvers.Problem:
+    """Problem ``index`` of ``python -m comparisons capacity``, a full-body pose at 1e-6."""
+    from comparisons.capacity import problems
+
+    (_, _, delta), problem = problems(3, 0)[index]
+    assert delta == 1e-6 and problem.A.shape == (71, 416)
+    return problem
+
+
+def _assert_daqp_x(problem: qpsolvers.Problem, sol) -> None:
+    """DAQP at its tight tolerance finds the problem, x within 1e-8 of sol.x."""
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found and np.abs(sol.x - reference.x).max() <= 1e-8
+
+
 def _full_body_poses() -> list[dict]:
     """The bundled full-body poses with all 71 rows."""
     return [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+
+
+def _solve_recording(monkeypatch, problem: qpsolvers.Problem):
+    """``(sol, result)``: sol found to a KKT residual of 1e-12, result the kernel's one call's."""
+    lean = _record_compiled_steps(monkeypatch)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    (result,) = lean
+    return sol, result
 
 
 def _record_compiled_steps(monkeypatch) -> list:
