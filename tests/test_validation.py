@@ -218,21 +218,36 @@ def test_bad_initvals_and_active_set():
 
 
 def test_sparse_diagonal_P_of_every_format():
-    """scipy.sparse.diags (DIA, read without conversion), CSR and CSC agree with dense."""
+    """A diagonal P as DIA, CSR or CSC (read without conversion) gives dense P's x exactly."""
     import scipy.sparse as spa
     from problems import random_problem, solve
+
+    from qpsolvers_partition._validation import _stored_diagonal
 
     base = random_problem(4, 20, 4, load=3.0)
     expected = solve(base)
     p = base.P.diagonal()
     for P in (spa.diags(p), spa.csr_matrix(np.diag(p)), spa.csc_matrix(np.diag(p))):
+        np.testing.assert_array_equal(_stored_diagonal(P, 20), p)
         got = solve(qpsolvers.Problem(P, base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub))
         assert got.found
-        np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(got.x, expected.x)
+    # Not only the diagonal stored (an entry off it, or a zero dropped):
+    # the general reading, with the same answer.
+    coupled = spa.csc_matrix(np.diag(p) + np.eye(20, k=1) * 1e-3)
+    assert _stored_diagonal(coupled, 20) is None
+    q = p.copy()
+    q[5] = 0.0
+    dropped = spa.csc_matrix(np.diag(q))
+    assert dropped.nnz == 19 and _stored_diagonal(dropped, 20) is None
+    sparse_zero = qpsolvers.Problem(dropped, base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
+    dense_zero = qpsolvers.Problem(np.diag(q), base.q, A=base.A, b=base.b, lb=base.lb, ub=base.ub)
+    np.testing.assert_array_equal(solve(sparse_zero).x, solve(dense_zero).x)
     bad = p.copy()
     bad[3] = np.nan
-    with pytest.raises(ValueError, match="P contains NaN"):
-        solve(qpsolvers.Problem(spa.diags(bad), base.q, A=base.A, b=base.b, lb=base.lb))
+    for P in (spa.diags(bad), spa.csc_matrix(np.diag(bad))):
+        with pytest.raises(ValueError, match="P contains NaN"):
+            solve(qpsolvers.Problem(P, base.q, A=base.A, b=base.b, lb=base.lb))
     with pytest.raises(ValueError, match="P has shape"):
         solve(qpsolvers.Problem(spa.diags(p[:-1]), base.q, A=base.A, b=base.b))
 
