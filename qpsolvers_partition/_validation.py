@@ -179,6 +179,14 @@ def _stored_offdiagonal_nonzero(P: spa.csr_matrix) -> bool:
     return bool(P.data[P.indices != rows].any())
 
 
+# A scipy.sparse A beside a diagonal P (and no G) is read dense up to this
+# many entries, m n: the compiled kernel needs a dense A, and at muscle
+# sizes the sparse path took 20-80x its time (measured, at-capacity poses,
+# A in CSC as qpsolvers recommends: 31 x 416 with 16% nonzeros 6.6 against
+# 0.32 ms, 27 x 63 12.4 against 0.15 ms), while 2 MB of dense A costs no
+# memory to speak of. Not measured: where the sparse path starts to win.
+DENSE_A_MAX_ENTRIES = 2**18
+
 # Largest sparse, non-diagonal P analysed and factored dense: the sparse
 # factorisations' overhead dominates below (measured, random sparse definite
 # P with m = n/4: dense 4x faster at n = 100, 1.7x at 400, even at 800;
@@ -355,6 +363,9 @@ def normalize(
     if not (fused and _lean.vectors_valid(q, b, lb_, ub_, A)):
         _check_vectors(q, A, b, lb_, ub_)
     diag, dense, singular, nonconvexity = _curvature(P) if curvature is None else curvature
+    if diag is not None and G is None and spa.issparse(A):
+        if A.shape[0] * A.shape[1] <= DENSE_A_MAX_ENTRIES:
+            A = A.toarray()
     given = (lb is not None, ub is not None)
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)
     return qp if G is None else _lift(qp, G, h)

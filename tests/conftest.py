@@ -32,3 +32,13 @@ def _quiet_peer_conversions():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", qpsolvers.warnings.SparseConversionWarning)
         yield
+
+
+@pytest.fixture(autouse=True)
+def _sparse_inputs_stay_sparse(monkeypatch):
+    # A small scipy.sparse A beside a diagonal P is read dense by default
+    # (_validation.DENSE_A_MAX_ENTRIES); the tests of the sparse path use
+    # small problems, so they keep it sparse. test_validation tests the default.
+    from qpsolvers_partition import _validation
+
+    monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 0)

@@ -287,3 +287,30 @@ def test_diagonal_curvature_is_analysed_alike_with_and_without_the_kernel(
     if not compiled:
         monkeypatch.setattr(_validation, "_lean", None)
     assert _validation._diagonal_curvature(np.array(diag))[2] is singular
+
+
+def test_small_sparse_A_beside_a_diagonal_P_is_read_dense(monkeypatch):
+    """At muscle sizes a scipy.sparse A goes to the compiled kernel, densely, with the same x."""
+    import scipy.sparse as spa
+    from problems import qpsolvers_kkt_rel
+
+    from qpsolvers_partition import _validation
+    from qpsolvers_partition._validation import normalize
+
+    monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 2**18)  # the default
+    from comparisons.capacity import problems
+
+    _, dense = problems(1, 0)[40]
+    assert dense.A.shape == (31, 416) and isinstance(dense.A, np.ndarray)
+    for A in (spa.csc_matrix(dense.A), spa.csr_matrix(dense.A)):
+        sparse = qpsolvers.Problem(dense.P, dense.q, A=A, b=dense.b, lb=dense.lb, ub=dense.ub)
+        assert isinstance(normalize(*sparse.unpack()).A, np.ndarray)
+        got, expected = solve(sparse), solve(dense)
+        assert got.found and qpsolvers_kkt_rel(got) <= 1e-12
+        np.testing.assert_array_equal(got.x, expected.x)
+    # Beyond the limit, or beside a non-diagonal P, A stays sparse.
+    monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 31 * 416 - 1)
+    assert spa.issparse(normalize(*sparse.unpack()).A)
+    monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 2**18)
+    coupled = dense.P.toarray() + 1e-3 * np.eye(416, k=1) + 1e-3 * np.eye(416, k=-1)
+    assert spa.issparse(normalize(coupled, dense.q, None, None, A, dense.b).A)
