@@ -180,12 +180,16 @@ def _stored_offdiagonal_nonzero(P: spa.csr_matrix) -> bool:
 
 
 # A scipy.sparse A beside a diagonal P (and no G) is read dense up to this
-# many entries, m n: the compiled kernel needs a dense A, and at muscle
-# sizes the sparse path took 20-80x its time (measured, at-capacity poses,
-# A in CSC as qpsolvers recommends: 31 x 416 with 16% nonzeros 6.6 against
-# 0.32 ms, 27 x 63 12.4 against 0.15 ms), while 2 MB of dense A costs no
-# memory to speak of. Not measured: where the sparse path starts to win.
+# many entries, m n, when at least this fraction of them is nonzero: the
+# compiled kernel needs a dense A, and at muscle sizes the sparse path took
+# 20-80x its time (measured, at-capacity poses, A in CSC as qpsolvers
+# recommends: 31 x 416 with 16% nonzeros 6.6 against 0.32 ms, 27 x 63 12.4
+# against 0.15 ms). Random box QPs, sparse over dense time: 30 x 500 at 20%
+# 10.9x, 100 x 2000 at 5% 2.3x, 100 x 2600 at 1% 1.0x, 200 x 1300 at 1%
+# 1.2x, but 300 x 3000 at 1% 0.6x, and below 1% from 0.3x (500 x 500 at
+# 0.4%, where the dense m^3 factors dominate) to 1.4x.
 DENSE_A_MAX_ENTRIES = 2**18
+DENSE_A_MIN_DENSITY = 0.01
 
 # Largest sparse, non-diagonal P analysed and factored dense: the sparse
 # factorisations' overhead dominates below (measured, random sparse definite
@@ -364,7 +368,8 @@ def normalize(
         _check_vectors(q, A, b, lb_, ub_)
     diag, dense, singular, nonconvexity = _curvature(P) if curvature is None else curvature
     if diag is not None and G is None and spa.issparse(A):
-        if A.shape[0] * A.shape[1] <= DENSE_A_MAX_ENTRIES:
+        entries = A.shape[0] * A.shape[1]
+        if entries <= DENSE_A_MAX_ENTRIES and A.nnz >= DENSE_A_MIN_DENSITY * entries:
             A = A.toarray()
     given = (lb is not None, ub is not None)
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)

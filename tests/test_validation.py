@@ -308,9 +308,12 @@ def test_small_sparse_A_beside_a_diagonal_P_is_read_dense(monkeypatch):
         got, expected = solve(sparse), solve(dense)
         assert got.found and qpsolvers_kkt_rel(got) <= 1e-12
         np.testing.assert_array_equal(got.x, expected.x)
-    # Beyond the limit, or beside a non-diagonal P, A stays sparse.
+    # Beyond the limit, below 1% nonzeros or beside a non-diagonal P, A
+    # stays sparse.
     monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 31 * 416 - 1)
     assert spa.issparse(normalize(*sparse.unpack()).A)
     monkeypatch.setattr(_validation, "DENSE_A_MAX_ENTRIES", 2**18)
+    thin = spa.random(31, 416, density=0.005, random_state=0, format="csc")
+    assert spa.issparse(normalize(dense.P, dense.q, None, None, thin, dense.b).A)
     coupled = dense.P.toarray() + 1e-3 * np.eye(416, k=1) + 1e-3 * np.eye(416, k=-1)
     assert spa.issparse(normalize(coupled, dense.q, None, None, A, dense.b).A)
