@@ -59,10 +59,6 @@ cdef enum:
 # m = 128 the blocked one wins).
 cdef enum:
     UNBLOCKED_MAX = 112
-# Growth of the proximal weight when a proximal step finds no increase (a
-# retry from the same point, up to prox_start times S's largest diagonal entry).
-cdef double RETRY_GROWTH = 100.0
-
 
 cdef inline double _smaller(double a, double b) noexcept nogil:
     return a if a < b else b
@@ -611,6 +607,7 @@ def newton_loop(
     double drift_ratio,
     double prox_start,
     double prox_solved,
+    double prox_retry,
     double certificate_margin,
     double deadline,
 ):
@@ -626,12 +623,11 @@ def newton_loop(
     A nearly linear piece gets a longer step (geometric extension, then
     Illinois), as in the globalised iteration. A proximal step whose line
     search finds no increase, though it predicted one above d's rounding, is
-    retried from the same point with mu 100 times larger (anchored there),
-    up to ``prox_start`` times S's largest diagonal entry. A nearly linear
-    piece whose
-    step proves infeasibility, a line search without increase, a Newton
-    step on one piece that leaves a residual (rounding) or ``max_steps``
-    stop the loop.
+    retried from the same point with mu ``prox_retry`` times larger
+    (anchored there), up to ``prox_start`` times S's largest diagonal entry.
+    A nearly linear piece whose step proves infeasibility, a line search
+    without increase, a Newton step on one piece that leaves a residual
+    (rounding) or ``max_steps`` stop the loop.
 
     ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
     tolerance of the caller's rows. Past ``deadline`` (a ``time.perf_counter``
@@ -839,7 +835,7 @@ def newton_loop(
                     asc[i] += mu * (y[i] - anchor[i])
                 obj += _penalty(y, anchor, mu)
                 memcpy(&anchor[0], &y[0], m * sizeof(double))
-                mu = _smaller(RETRY_GROWTH * mu, prox_start * _scale_of(S))
+                mu = _smaller(prox_retry * mu, prox_start * _scale_of(S))
                 memcpy(&c[0], &c0[0], n * sizeof(double))
                 _factor_shifted(S, L, mu)
                 _solve(L, asc, step)

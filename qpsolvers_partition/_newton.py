@@ -51,6 +51,10 @@ MAX_EXTENSIONS = 40
 # and how well a proximal subproblem must be solved before the anchor moves.
 PROX_MU_START = 1e-2
 PROX_SOLVED = 0.1
+# Growth of mu when the kernel retries a proximal step that found no
+# increase (from the same point, up to PROX_MU_START times S's largest
+# diagonal entry; ``_lean.newton_loop``).
+PROX_RETRY = 100.0
 # Relative margin of a Farkas certificate that rounding cannot explain.
 CERTIFICATE_MARGIN = 1e-9
 # Lean steps (compiled, or numpy_steps) before the globalised iteration takes
@@ -165,6 +169,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         DRIFT_RATIO,
         PROX_MU_START,
         PROX_SOLVED,
+        PROX_RETRY,
         CERTIFICATE_MARGIN,
         _deadline.current(),
     )
