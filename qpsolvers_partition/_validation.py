@@ -90,10 +90,11 @@ class BoxQP:
 def refuse_complex(v, name: str) -> None:
     # numpy would drop the imaginary part with only a ComplexWarning. An
     # array's dtype first: the general test takes 1.5 us, 7 times a frame.
-    if isinstance(v, np.ndarray):
+    if isinstance(v, np.ndarray) or spa.issparse(v):
+        # Every scipy.sparse format has a dtype; not all have .data (DOK).
         complex_entries = v.dtype.kind == "c"
     else:
-        complex_entries = np.iscomplexobj(v.data if spa.issparse(v) else v)
+        complex_entries = np.iscomplexobj(v)
     if complex_entries:
         raise ValueError(f"{name} must be real, got complex entries")
 

@@ -202,6 +202,28 @@ def test_complex_data_is_refused(name):
         run(**{name: value})
 
 
+@pytest.mark.parametrize("fmt", ["csc", "csr", "coo", "lil", "dok", "dia", "bsr"])
+def test_every_sparse_format_is_read(fmt):
+    """P, A and G in any scipy.sparse format, matrix or array: the dense x.
+
+    DOK has no ``.data``: until session 15 it failed with an AttributeError
+    from the complex-entry check.
+    """
+    import scipy.sparse as spa
+    from test_inequalities import inequality_problem
+
+    dense = inequality_problem(0, 8, 2, 3, True, True)
+    expected = solve(dense)
+    assert expected.found
+    for kind in (spa.csc_matrix, spa.csc_array):
+        P, A, G = (kind(M).asformat(fmt) for M in (dense.P, dense.A, dense.G))
+        got = solve(qpsolvers.Problem(P, dense.q, G, dense.h, A, dense.b, dense.lb, dense.ub))
+        assert got.found
+        np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="^P must be real"):
+        solve(qpsolvers.Problem(spa.dok_matrix(dense.P * (1.0 + 1.0j)), dense.q))
+
+
 def test_complex_initvals_are_refused():
     with pytest.raises(ValueError, match="^initvals must be real"):
         solve(qpsolvers.Problem(**base()), initvals=np.zeros(N) + 1j)
