@@ -309,7 +309,10 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
     ineq = qp.ineq
     n = qp.n if ineq is None else ineq.n
     refuse_complex(initvals, "initvals")
-    x0 = np.asarray(initvals, dtype=float).ravel()
+    try:
+        x0 = np.asarray(initvals, dtype=float).ravel()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"initvals must be a real vector: {e}") from None
     if x0.shape != (n,) or not np.isfinite(x0).all():
         raise ValueError(f"initvals must be a finite vector of length {n}")
     if ineq is None:
@@ -318,8 +321,13 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
 
 
 def _mask(indices, n: int, name: str) -> np.ndarray:
-    idx = np.asarray(list(indices), dtype=int)
-    if idx.size and (idx.min() < 0 or idx.max() >= n):
+    idx = np.asarray(list(indices))
+    if idx.size == 0:
+        return np.zeros(n, dtype=bool)
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+        # Cast to int, 0.5 named variable 0, and a boolean mask variables 0 and 1.
+        raise ValueError(f"{name} must be a list of integer indices, got {idx.dtype} entries")
+    if idx.min() < 0 or idx.max() >= n:
         raise ValueError(f"{name} has an index outside [0, {n})")
     mask = np.zeros(n, dtype=bool)
     mask[idx] = True

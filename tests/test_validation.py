@@ -237,6 +237,14 @@ def test_bad_initvals_and_active_set():
         solve(problem, active_set=qpsolvers.ActiveSet(lb_indices=[N]))
     with pytest.raises(ParamError, match="qpsolvers.ActiveSet"):
         solve(problem, active_set=[0])
+    with pytest.raises(ValueError, match="^initvals must be a real vector"):
+        solve(problem, initvals=["a"] * N)
+    # A float index, or a boolean mask passed for indices, is not cast.
+    for indices in ([0.5], np.ones(N, dtype=bool).tolist()):
+        with pytest.raises(ValueError, match="^active_set.ub_indices must be a list of integer"):
+            solve(problem, active_set=qpsolvers.ActiveSet(ub_indices=indices))
+    seeded = solve(problem, active_set=qpsolvers.ActiveSet(ub_indices=np.array([1, 2])))
+    assert seeded.found
 
 
 def test_sparse_diagonal_P_of_every_format():
