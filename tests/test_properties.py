@@ -38,6 +38,7 @@ def is_tight(peer) -> bool:
 
 
 @given(problems)
+@example(random_problem(304, 1, 0, infinite=0.3, column_scale=2.0))  # P = 6.4e-4 (below)
 def test_feasible_problems_agree_with_peers(problem):
     sol = solve(problem)
     assert sol.found, sol.extras
@@ -48,8 +49,13 @@ def test_feasible_problems_agree_with_peers(problem):
     # at residuals of 1e-10 with x still 1e-7 away (seen with OSQP at cond 2e7,
     # and Clarabel 1e-6 away from OSQP, ProxSuite and partition at cond 1e8).
     # There only DAQP, an active-set method that solves its final KKT system
-    # exactly, must agree; otherwise some peer must.
-    well_conditioned = np.linalg.cond(problem.P) <= 1e4
+    # exactly, must agree; otherwise some peer must. The same holds for a
+    # nearly flat objective: with P = 6.4e-4 (n = 1, x at its bound) Clarabel
+    # stopped 1e-5 away with a duality gap of 2.8e-12, where DAQP, PIQP and
+    # partition agree to 1e-15 (stress profile): a gap bounds the error in x
+    # by sqrt(2 gap / lambda_min(P)).
+    eigenvalues = np.linalg.eigvalsh(problem.P)
+    well_conditioned = eigenvalues[0] >= 1e-2 and eigenvalues[-1] <= 1e4 * eigenvalues[0]
     agreements = []
     for name in PEER_NAMES:
         peer = qpsolvers.solve_problem(problem, solver=name, **PEERS[name])
