@@ -661,6 +661,11 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     c = qp.q + A.T @ y
     grad = dual.curv.times(x) + c
     wrong = (part.lower & ~dual.curv.pinned & (grad < 0)) | (part.upper & (grad > 0))
+    # Free variables must be stationary too: with dependent rows the LU of
+    # the augmented system can return a y of 1e13 along null(A_F'), and x
+    # then solves its rows only to the rounding of A'y at that size (seen:
+    # a dual residual of 9e-3 relative, reported optimal; stress profile).
+    wrong |= free
     if (wrong & (np.abs(grad) > 1e-9 * (np.abs(c) + 1.0))).any():
         return None
     point = BoxPoint(x, part)

@@ -39,6 +39,7 @@ def is_tight(peer) -> bool:
 
 @given(problems)
 @example(random_problem(304, 1, 0, infinite=0.3, column_scale=2.0))  # P = 6.4e-4 (below)
+@example(random_problem(53, 4, 1, redundant=1, infinite=0.3, load=0.1))  # see the next test
 def test_feasible_problems_agree_with_peers(problem):
     sol = solve(problem)
     assert sol.found, sol.extras
@@ -67,6 +68,43 @@ def test_feasible_problems_agree_with_peers(problem):
             assert agrees, name
         agreements.append(agrees)
     assert not agreements or any(agreements)
+
+
+@pytest.mark.parametrize(
+    "seed, n, redundant, fixed, load, column_scale",
+    [
+        (53, 4, 1, 0, 0.1, 0.0),
+        (699946582, 6, 1, 3, 100.0, 2.0),
+        (1620701157, 5, 1, 2, 1.0, 0.0),
+        (2070779094, 4, 2, 0, 0.1, 2.0),
+        (1588336696, 4, 1, 0, 10.0, 0.0),
+    ],
+)
+def test_dependent_rows_never_give_a_wrong_answer(seed, n, redundant, fixed, load, column_scale):
+    """One row and its multiples, a diagonal P: the polish must keep x stationary.
+
+    Until session 15 the augmented polish of the dual iteration accepted an
+    LU solution whose y had grown to 1e13 along null(A_F'): A x = b held, but
+    x solved its stationarity rows only to the rounding of A'y at that size,
+    and these were reported optimal with relative dual residuals of 9e-3 to
+    2.3 (16 of 6,000 such draws; the first was found by the stress profile).
+    """
+    problem = random_problem(
+        seed,
+        n,
+        1,
+        redundant=redundant,
+        fixed=fixed,
+        infinite=1.0 if seed != 53 else 0.3,
+        load=load,
+        column_scale=column_scale,
+    )
+    sol = solve(problem)
+    assert sol.found
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found
+    np.testing.assert_allclose(sol.x, reference.x, rtol=0, atol=1e-8)
 
 
 def infeasible_problem(seed: int, n: int, m: int, inconsistent: bool):
