@@ -661,12 +661,18 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     c = qp.q + A.T @ y
     grad = dual.curv.times(x) + c
     wrong = (part.lower & ~dual.curv.pinned & (grad < 0)) | (part.upper & (grad > 0))
-    # Free variables must be stationary too: with dependent rows the LU of
-    # the augmented system can return a y of 1e13 along null(A_F'), and x
-    # then solves its rows only to the rounding of A'y at that size (seen:
-    # a dual residual of 9e-3 relative, reported optimal; stress profile).
-    wrong |= free
     if (wrong & (np.abs(grad) > 1e-9 * (np.abs(c) + 1.0))).any():
+        return None
+    # Free variables must be stationary too, against the size of the terms
+    # (qpsolvers' relative dual residual): with dependent rows the LU of the
+    # augmented system can return a y of 1e13 along null(A_F'), and x then
+    # solves its rows only to the rounding of |A'||y| (seen: a dual residual
+    # of 9e-3 relative, reported optimal; stress profile). Per entry against
+    # |A'||y| that passes, and against |c| it refuses exact answers whose
+    # A'y cancels (|A'||y| = 1e8, c = 1e-8).
+    terms = (dual.curv.times(x), qp.q, c - qp.q)
+    scale = max(1.0, *(float(np.max(np.abs(t), initial=0.0)) for t in terms))
+    if float(np.max(np.abs(grad[free]), initial=0.0)) > 1e-9 * scale:
         return None
     point = BoxPoint(x, part)
     polished = dual._iterate(y, c, point, None)
