@@ -32,13 +32,15 @@ POLISH_BELOW = 1e-6
 NEAR_BOUND = 1e-9
 
 
-def polish(qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None) -> tuple | None:
+def polish(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None, augmented=False
+) -> tuple | None:
     """KKT solution of the original problem on a partition, or None.
 
     The solution of :func:`solve_on_partition`, when it lies in the box (to
     rounding, then clipped).
     """
-    solved = solve_on_partition(qp, x, part, y)
+    solved = solve_on_partition(qp, x, part, y, augmented)
     if solved is None:
         return None
     x = clip_to_box(solved[0], qp.lb, qp.ub)
@@ -46,7 +48,7 @@ def polish(qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = Non
 
 
 def solve_on_partition(
-    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray | None = None, augmented=False
 ) -> tuple | None:
     """KKT solution of the original problem on a partition, box aside, or None.
 
@@ -55,7 +57,10 @@ def solve_on_partition(
     system singular; it is left out when x_B already satisfies it to
     rounding, and its multiplier is kept from ``y`` (the iterate's). None
     when the system is singular otherwise (the solution is not unique on the
-    partition). The free variables may leave the box.
+    partition). The free variables may leave the box. With ``augmented``
+    (and no ``y``), a diagonal P too goes through the augmented system's LU
+    rather than the elimination of its curved variables, which loses digits
+    to cancellation when their curvatures are far apart.
     """
     free = part.free
     if not free.any():
@@ -90,7 +95,7 @@ def solve_on_partition(
     # cost far more and could only find a y less trustworthy.
     if solved is None and (y is None or qp.diag is not None):
         try:
-            if qp.diag is not None:
+            if qp.diag is not None and not augmented:
                 solved = _solve_diagonal(qp.diag, A, free, -qp.q, blocks[3])
             else:
                 solved = solve_augmented(*blocks)

@@ -57,7 +57,7 @@ from ._active_set import (
 )
 from ._alm import solve_alm
 from ._box import Partition
-from ._polish import candidate_partitions, polish
+from ._polish import POLISH_BELOW, candidate_partitions, polish
 from ._residuals import partition_residual
 from ._validation import SINGULAR_TOL, BoxQP
 
@@ -86,6 +86,15 @@ MAX_RETREATS = 3
 # within ROUNDING_FLOOR * tol (seen: 1.07e-12 at tol = 1e-12), else "stalled".
 STALL_ITERATIONS = 5
 ROUNDING_FLOOR = 100.0
+# Iterates that still travel at rho's floor are not stalled: two successive
+# moves of x, or of y, longer than TRAVEL times the iterate's size (rounding
+# moves are some 1e-12 of it) and within CONSISTENT of the same direction.
+TRAVEL = 1e-6
+CONSISTENT = 0.9
+# Outer steps at the floor, without halving the best residual, for which
+# travel defers the stall test: beyond, travel that slow is a stall too
+# (fuzzed problems with curvatures 1e16 apart ran to MAX_OUTER, still failing).
+TRAVEL_STEPS = 40
 # Absolute row tolerance of a subproblem: INNER_ABS times the outer residual
 # (between tol and INNER_MAX) times the largest row term.
 INNER_ABS = 0.1
@@ -140,8 +149,9 @@ def solve_proximal(
     safeguards: set = set()
     previous_res = np.inf
     retreats = 0
-    stalls = 0
+    stalls = flat = 0
     best: tuple | None = None
+    last, previous_moves = None, (None, None)
     for k in range(1, MAX_OUTER + 1):
         _deadline.check()
         inner_settings = _inner_settings(qp, settings, anchor[: qp.n], previous_res)
@@ -166,21 +176,38 @@ def solve_proximal(
         # travelling (an LP-like variable crosses its box in steps of its
         # reduced cost over rho): only at the floor is it rounding.
         floor = rho <= RHO_MIN * scale
-        stalls = 0 if best is None or res < 0.5 * best[0] or not floor else stalls + 1
+        # Nor is it rounding while the iterates still travel there: 2 x 2
+        # problems whose equality rows fix x (a variable of curvature 1e3
+        # among ones of 1e-2) ended stalled, y still moving 30% a step
+        # towards the point that frees the variable (found by a fuzz).
+        moves = (None, None) if last is None else (point[0] - last[0], point[1] - last[1])
+        # A move that raises the residual is no progress (a banded problem
+        # travelled 170 outer steps so, its residual 2e-6 -> 4e-5).
+        travelling = (
+            ROUNDING_FLOOR * settings.tol < res < previous_res
+            and any(
+                _travelling(step, before, v)
+                for step, before, v in zip(moves, previous_moves, point[:2], strict=True)
+            )
+        )
+        if best is None or res < 0.5 * best[0] or not floor:
+            stalls, flat = 0, 0
+        else:
+            flat += 1
+            stalls += not (travelling and flat <= TRAVEL_STEPS)
         if best is None or res < best[0]:
             best = (res, *point)
         repeated = part is not None and np.array_equal(new_part.free, part.free)
         converged = res <= settings.tol
         for candidate in candidate_partitions(qp, point[0], point[2], repeated or converged, res):
-            polished = polish(qp, point[0], candidate, point[1])
-            if polished is not None:
-                px, py = polished
-                pres = partition_residual(qp, px, py, candidate)
-                # A converged iterate is exact only to tol: its polish, when
-                # better, is exact to rounding.
-                if pres <= settings.tol and pres < res:
-                    safeguards.add("exact_polish")
-                    return _done(px, py, candidate, inner, k, safeguards, pres), info
+            exact = _exact_polish(qp, point, candidate, settings.tol)
+            if exact is None:
+                continue
+            # A converged iterate is exact only to tol: its polish, when
+            # better, is exact to rounding.
+            if exact[2] <= settings.tol and exact[2] < res:
+                safeguards.add("exact_polish")
+                return _done(*exact[:2], candidate, inner, k, safeguards, exact[2]), info
         if converged:
             return _done(*point, inner, k, safeguards, res), info
         ray = recession_direction(qp, (x - anchor)[: qp.n])
@@ -203,6 +230,7 @@ def solve_proximal(
             rho = max(rho / RHO_DECREASE, RHO_MIN * scale)
         previous_res = res
         anchor, part, y_anchor = x, new_part, point[1]
+        last, previous_moves = point[:2], moves
     info = {"proximal_iterations": k, "rho": rho}
     if best is not None and best[0] <= ROUNDING_FLOOR * settings.tol:
         res, x, y, new_part = best
@@ -231,6 +259,27 @@ def alm_first(qp: BoxQP) -> bool:
 
 def _little_slack(qp: BoxQP) -> bool:
     return qp.ineq is None and qp.n - qp.m <= LITTLE_SLACK * qp.m
+
+
+def _exact_polish(qp: BoxQP, point: tuple, part: Partition, tol: float) -> tuple | None:
+    """(x, y, residual) of the polish on ``part``, or None when there is none.
+
+    Nearest the iterate first. With a diagonal P, a polish that comes close
+    (``POLISH_BELOW``) but misses is solved again by the augmented system's
+    LU: the refinement nearest a far iterate can stop short of rounding (a
+    2 x 2 problem with inequalities, curvatures 1e-2 and 2e3 and y of 1.6e4,
+    kept a primal residual of 8e-13, a duality gap of 1.4e-8), and so does
+    the elimination of the curved variables (3e-11).
+    """
+    polished = polish(qp, point[0], part, point[1])
+    found = None if polished is None else (*polished, partition_residual(qp, *polished, part))
+    if qp.diag is None or found is None or found[2] <= tol or not found[2] <= POLISH_BELOW:
+        return found
+    direct = polish(qp, point[0], part, augmented=True)
+    if direct is None:
+        return found
+    pres = partition_residual(qp, *direct, part)
+    return (*direct, pres) if pres < found[2] else found
 
 
 def _polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) -> Result | None:
@@ -397,6 +446,15 @@ def _subproblem(
     diag[lift.slacks] = 1.0 / delta
     q[lift.slacks] = y_anchor
     return dataclasses.replace(sub, diag=diag, q=q)
+
+
+def _travelling(step, before, point: np.ndarray) -> bool:
+    """Whether two successive moves of an iterate go one way, far above its rounding."""
+    if step is None or before is None:
+        return False
+    size = TRAVEL * (1.0 + float(np.max(np.abs(point), initial=0.0)))
+    a, b = float(np.linalg.norm(step)), float(np.linalg.norm(before))
+    return a > size and b > size and float(step @ before) >= CONSISTENT * a * b
 
 
 def _farkas(qp: BoxQP, w: np.ndarray) -> np.ndarray | None:

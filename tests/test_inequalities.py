@@ -5,7 +5,7 @@ import qpsolvers
 import scipy.sparse as spa
 from hypothesis import given
 from hypothesis import strategies as st
-from problems import definite_P, kkt_rel, solve
+from problems import definite_P, kkt_rel, qpsolvers_kkt_rel, solve
 
 REFERENCE = "daqp" if "daqp" in qpsolvers.available_solvers else None
 
@@ -141,3 +141,31 @@ def test_sparse_non_diagonal_P_with_inequalities():
         expected, got = solve(dense), solve(sparse)
         check_solution(sparse, got)
         np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-10)
+
+
+def test_equality_rows_that_fix_x_beside_inequalities():
+    """A x = b fixes x (A square); two inactive inequalities; curvatures 1.6e-2 and 1.9e3.
+
+    Found by a fuzz (session 15). The proximal loop stalled at rho's floor
+    while y still travelled 30% a step towards the point that frees x_1 from
+    its bound, and the polish nearest the far iterate then stopped at a
+    duality gap of 1.4e-8 (y is 1.6e4); the augmented system's LU is exact.
+    """
+    A = np.array(
+        [[1.0590461889358196, 0.2219554767986453], [0.5283668781631711, 0.18560204878684083]]
+    )
+    b = np.array([-0.289449341832481, -0.0957259126272956])
+    G = np.array(
+        [[-0.08090759217419531, 0.2807326673697506], [0.9257855642764846, -1.1422009072964072]]
+    )
+    h = np.array([0.46234396128522487, -0.5873661803123577])
+    P = np.diag([1.6395473439822665e-02, 1.9223446741652906e03])
+    q = np.array([67.87265650726073, -3.783651535118082])
+    lb = np.array([-0.8455037930030005, 0.26052906448118485])
+    ub = np.array([1.2193272044637895, 1.129650914614409])
+    for P_ in (P, spa.csc_matrix(P)):
+        sol = solve(qpsolvers.Problem(P_, q, G, h, A, b, lb, ub))
+        assert sol.found, sol.extras
+        np.testing.assert_allclose(sol.x, np.linalg.solve(A, b), rtol=0, atol=1e-12)
+        assert qpsolvers_kkt_rel(sol) <= 1e-12
+        assert (sol.z == 0.0).all()

@@ -171,11 +171,12 @@ def test_a_negative_diagonal_entry_is_a_clear_error():
 
 
 def test_a_stalled_proximal_loop_gets_the_augmented_lagrangian():
-    # Sparse banded rows, three dense, a third of P zero (n = 1871, m = 816,
-    # from a robustness sweep): the proximal loop stalls after 19 outer
-    # steps; the augmented Lagrangian, its last resort since session 9,
-    # solves it exactly.
-    problem = banded_dense_rows_problem(31)
+    # Sparse banded rows, three dense, a third of P zero (from a robustness
+    # sweep): the proximal loop stalls after 30 outer steps, its residual
+    # rising at rho's floor; the augmented Lagrangian, its last resort since
+    # session 9, solves it exactly. (Until session 15 this was seed 31,
+    # which the proximal loop now solves itself: it stalled while travelling.)
+    problem = banded_dense_rows_problem(56)
     sol = solve(problem)
     assert sol.found and "alm" in sol.extras["safeguards"]
     assert qpsolvers_kkt_rel(sol) <= 1e-11
@@ -185,5 +186,5 @@ def test_a_stalled_proximal_loop_gets_the_augmented_lagrangian():
 
 
 def test_a_budget_keeps_the_proximal_loop_alone():
-    sol = solve(banded_dense_rows_problem(31), max_iter=150)
+    sol = solve(banded_dense_rows_problem(56), max_iter=150)
     assert "alm" not in sol.extras["safeguards"]
