@@ -1,4 +1,4 @@
-"""Command line: ``python -m comparisons {run,gate,report,muscles,bench,near-limit,capacity}``.
+"""Command line: ``python -m comparisons SUBCOMMAND`` (run, gate, report, muscles, bench, ...).
 
 ``run`` benchmarks a corpus and writes ``results.csv``, ``report.md`` and PNG
 plots; ``gate`` is the CI accuracy check (exit status 1 on violation);
@@ -6,7 +6,8 @@ plots; ``gate`` is the CI accuracy check (exit status 1 on violation);
 ``muscles`` runs static optimisation over a gait cycle (comparisons/gait.py);
 ``bench`` prints every speed ratio of the speed targets (comparisons/bench.py);
 ``near-limit`` is the stress run at the seed size (comparisons/near_limit.py);
-``capacity`` times every bundled MyoSuite pose at capacity (comparisons/capacity.py).
+``capacity`` times every bundled MyoSuite pose at capacity (comparisons/capacity.py);
+``fuzz`` checks small nasty QPs against Clarabel and PIQP (comparisons/fuzz.py).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from . import (
     capacity,
     corpora,
     environment,
+    fuzz,
     gait,
     gate,
     near_limit,
@@ -32,7 +34,12 @@ from . import (
 )
 
 # Subcommands with their own argument parsers.
-PASSTHROUGH = {"bench": bench.main, "near-limit": near_limit.main, "capacity": capacity.main}
+PASSTHROUGH = {
+    "bench": bench.main,
+    "near-limit": near_limit.main,
+    "capacity": capacity.main,
+    "fuzz": fuzz.main,
+}
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 

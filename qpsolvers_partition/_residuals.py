@@ -50,7 +50,8 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     """Largest relative KKT residual of the original problem at (x, y).
 
     Adds the sign condition of the bound multipliers, which qpsolvers'
-    duality gap cannot see when the other bound is infinite.
+    duality gap cannot see when the other bound is infinite, and each row's
+    residual relative to its own terms (``row_residual``).
     """
     z_box, kkt = kkt_point(qp, x, y, ~part.free)
     Px = qp.diag * x if qp.diag is not None else qp.P @ x
@@ -58,7 +59,30 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
         1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, qp.A.T @ y, z_box))
     )
     sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / dual_scale
-    return max(kkt["primal_residual_rel"], kkt["dual_residual_rel"], kkt["duality_gap_rel"], sign)
+    return max(
+        kkt["primal_residual_rel"],
+        kkt["dual_residual_rel"],
+        kkt["duality_gap_rel"],
+        sign,
+        row_residual(qp, x),
+    )
+
+
+def row_residual(qp: BoxQP, x: np.ndarray) -> float:
+    """max_i |A_i x - b_i| / (|A_i|_1 |x|_inf + |b_i|), each row against its own scale.
+
+    qpsolvers' primal residual is relative to the largest row term only: a
+    row of terms 1e-5 beside one of 1e6 could then be off by 3% (a fuzzed
+    semidefinite problem was reported optimal so, its objective -34.6
+    against the true -30.7 of Clarabel, ProxSuite and DAQP). The scale is
+    the row's size at the size of x, the cheap bound of the definite path's
+    row test: against |A_i| |x| itself, a row whose variables sit within
+    rounding of 0 has terms of 1e-30 (QSCSD8 then failed).
+    """
+    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    size = np.asarray(absA.sum(axis=1)).ravel() * float(np.max(np.abs(x), initial=0.0))
+    scale = np.maximum(size + np.abs(qp.b), np.finfo(float).tiny)
+    return float(np.max(np.abs(qp.A @ x - qp.b) / scale, initial=0.0))
 
 
 def rows_met(qp: BoxQP, x: np.ndarray, tol: float) -> bool:

@@ -262,3 +262,16 @@ def test_exact_gap_command_runs_a_peer_at_its_high_settings(capsys):
     assert main(["HS51", "--solver", "piqp"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("HS51: qpsolvers' gap") and "objective" in out
+
+
+def test_fuzz_command_checks_partition_against_the_peers(capsys, monkeypatch):
+    from comparisons import fuzz
+
+    # Seed 1322 was a wrong answer until session 15 (tests/test_semidefinite.py).
+    assert fuzz.main(["--seeds", "1320:1324", "--exponent", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "seeds 1320-1323" in out and "0 wrong" in out
+    # A wrong answer is reported, and sets the exit status.
+    monkeypatch.setattr(fuzz, "feasible", lambda pr, x: False)
+    assert fuzz.main(["--seeds", "1322:1323"]) == 1
+    assert "seed 1322: wrong" in capsys.readouterr().out

@@ -188,3 +188,53 @@ def test_a_stalled_proximal_loop_gets_the_augmented_lagrangian():
 def test_a_budget_keeps_the_proximal_loop_alone():
     sol = solve(banded_dense_rows_problem(56), max_iter=150)
     assert "alm" not in sol.extras["safeguards"]
+
+
+def test_a_row_of_small_terms_is_met_on_its_own_scale():
+    """Rows of terms 1, 1e6 and 1e-5; P diagonal with two zero entries.
+
+    Found by ``python -m comparisons fuzz`` (seed 1322, session 15). The
+    proximal loop accepted a point (safeguard ``rounding_floor``) whose third
+    row was off by 3% of its own terms, 2.8e-13 of the largest row's, as
+    qpsolvers measures it: objective -34.6 against the true -30.73 of
+    Clarabel, ProxSuite and DAQP. Each row is now also met on its own scale.
+    """
+    P = np.diag([0.6853415117881922, 0.0, 0.011718035650656322, 0.0])
+    q = np.array([29.494161096664097, 9.46954910356071, -4.206610853948614, -1.3445597885120943])
+    A = np.array(
+        [
+            [
+                -2.7587276961845636e-01,
+                -3.9830677951710863e-01,
+                -8.374281710197824e-01,
+                -6.5679431093500107e-01,
+            ],
+            [
+                4.0601607318338397e05,
+                7.443221289678388e04,
+                8.3410936307566497e05,
+                -2.4782560031115281e05,
+            ],
+            [
+                1.7361281885472063e-06,
+                7.8177571854376068e-06,
+                2.1124856440942008e-06,
+                -2.0120346930439385e-06,
+            ],
+        ]
+    )
+    b = np.array([3.1924416934015742e-01, 3.466856199604093e05, -4.6858496285219495e-06])
+    lb = np.array(
+        [-1.463386196056273, -1.048804130457839, -1.0485500726277073, -0.5702466340484664]
+    )
+    ub = np.array(
+        [-0.13227862348952057, -0.7540499196716599, 0.7294773909946484, 0.09457718041648833]
+    )
+    problem = qpsolvers.Problem(P, q, A=A, b=b, lb=lb, ub=ub)
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    terms = np.abs(A) @ np.abs(sol.x) + np.abs(b)
+    assert (np.abs(A @ sol.x - b) <= 1e-10 * terms).all()
+    reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
+    assert reference.found
+    assert sol.obj == pytest.approx(reference.obj, rel=1e-9)
