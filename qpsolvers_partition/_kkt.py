@@ -276,13 +276,33 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if k + m > LSTSQ_MAX:
         return None
     dense = K.toarray() if sparse else K
-    sol = np.linalg.lstsq(dense, rhs, rcond=None)[0]
-    size = np.abs(dense) @ np.abs(sol) + np.abs(rhs)
-    if (np.abs(dense @ sol - rhs) > 1e-12 * size + np.finfo(float).tiny).any():
+    for sol in (np.linalg.lstsq(dense, rhs, rcond=None)[0], _rows_first(H, A_F, top, bottom)):
+        if sol is None or not np.isfinite(sol).all():
+            continue
+        size = np.abs(dense) @ np.abs(sol) + np.abs(rhs)
+        if (np.abs(dense @ sol - rhs) <= 1e-12 * size + np.finfo(float).tiny).all():
+            return sol[:k], sol[k:]
+    return None
+
+
+def _rows_first(H, A_F, top: np.ndarray, bottom: np.ndarray) -> np.ndarray | None:
+    """x_F from the rows alone when they fix it (A_F of full column rank), then y of least norm.
+
+    The least squares of the whole augmented matrix cuts its singular values
+    at eps times the largest, a curvature: beside curvatures of 7e7 that cut
+    the rows' own (a 4 x 2 problem, rows of 1 and 1e-4, ended stalled while
+    its rows fix x to 2e-16). Solved apart, A_F x_F = bottom and
+    A_F' y = top - H x_F each keep their own scale. None when the rows do
+    not fix x_F.
+    """
+    A = A_F.toarray() if spa.issparse(A_F) else np.asarray(A_F)
+    k = A.shape[1]
+    if k == 0 or A.shape[0] < k or np.linalg.matrix_rank(A) < k:
         return None
-    if not np.isfinite(sol).all():
-        return None
-    return sol[:k], sol[k:]
+    x = np.linalg.lstsq(A, bottom, rcond=None)[0]
+    H = H.toarray() if spa.issparse(H) else np.asarray(H)
+    y = np.linalg.lstsq(A.T, top - H @ x, rcond=None)[0]
+    return np.concatenate([x, y])
 
 
 def _schur_solver(h: np.ndarray, A_F: np.ndarray):

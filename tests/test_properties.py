@@ -107,6 +107,40 @@ def test_dependent_rows_never_give_a_wrong_answer(seed, n, redundant, fixed, loa
     np.testing.assert_allclose(sol.x, reference.x, rtol=0, atol=1e-8)
 
 
+def test_rows_that_fix_x_beside_curvatures_far_apart():
+    """Four consistent rows fix x (two of them 1e-3 apart in scale); curvatures 42 and 7e7.
+
+    ``python -m comparisons fuzz --exponent 8``, seed 559 (session 15): the
+    dual iteration bounced at 10x its row tolerance and every polish failed,
+    because the least squares of the augmented matrix cut the rows' singular
+    values beside the curvature 7e7; the rows alone fix x to 2e-16.
+    """
+    P = np.diag([4.177203172741030e01, 6.812625513119695e07])
+    q = np.array([-5.394117036209398, -0.5680193971467937])
+    A = np.array(
+        [
+            [-1.8407242566901669e-01, 4.3331991167288203e-01],
+            [-1.8407242566901669e-04, 4.3331991167288203e-04],
+            [4.7262820895675717e-01, -2.0688703874253704e00],
+            [4.2996651749602754e-01, -1.1927917743475336e00],
+        ]
+    )
+    b = np.array(
+        [
+            -2.3561369471835658e-01,
+            -2.3561369471835659e-04,
+            1.3771334582316326e00,
+            6.9620561849891405e-01,
+        ]
+    )
+    lb = np.array([-2.2739164897678292, -1.685659743377879])
+    ub = np.array([0.6603363610179942, 0.5559347223650359])
+    sol = solve(qpsolvers.Problem(P, q, A=A, b=b, lb=lb, ub=ub))
+    assert sol.found, sol.extras
+    np.testing.assert_allclose(sol.x, np.linalg.lstsq(A, b, rcond=None)[0], rtol=0, atol=1e-14)
+    assert qpsolvers_kkt_rel(sol) <= 1e-12
+
+
 def infeasible_problem(seed: int, n: int, m: int, inconsistent: bool):
     rng = np.random.default_rng(seed)
     P = np.diag(rng.uniform(0.1, 10.0, n))
