@@ -297,9 +297,11 @@ def _rows_first(H, A_F, top: np.ndarray, bottom: np.ndarray) -> np.ndarray | Non
     """
     A = A_F.toarray() if spa.issparse(A_F) else np.asarray(A_F)
     k = A.shape[1]
-    if k == 0 or A.shape[0] < k or np.linalg.matrix_rank(A) < k:
+    if k == 0 or A.shape[0] < k:
         return None
-    x = np.linalg.lstsq(A, bottom, rcond=None)[0]
+    x, _, rank, _ = np.linalg.lstsq(A, bottom, rcond=None)
+    if rank < k:
+        return None
     H = H.toarray() if spa.issparse(H) else np.asarray(H)
     y = np.linalg.lstsq(A.T, top - H @ x, rcond=None)[0]
     return np.concatenate([x, y])

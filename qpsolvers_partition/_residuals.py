@@ -69,7 +69,7 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
 
 
 def row_residual(qp: BoxQP, x: np.ndarray) -> float:
-    """max_i |A_i x - b_i| / (|A_i|_1 |x|_inf + |b_i|), each row against its own scale.
+    """max_i |A_i x - b_i| / (|A_i|_1 max(1, |x|_inf) + |b_i|), each row on its own scale.
 
     qpsolvers' primal residual is relative to the largest row term only: a
     row of terms 1e-5 beside one of 1e6 could then be off by 3% (a fuzzed
@@ -77,10 +77,15 @@ def row_residual(qp: BoxQP, x: np.ndarray) -> float:
     against the true -30.7 of Clarabel, ProxSuite and DAQP). The scale is
     the row's size at the size of x, the cheap bound of the definite path's
     row test: against |A_i| |x| itself, a row whose variables sit within
-    rounding of 0 has terms of 1e-30 (QSCSD8 then failed).
+    rounding of 0 has terms of 1e-30 (QSCSD8 then failed). At least 1, as
+    qpsolvers' scales are: at x* = 0 with b = 0 the test was otherwise
+    unreachable (a review: G x <= 0 active at the origin, 258 of 300
+    stalled). As in the definite path's bound, x includes the slacks of
+    lifted inequalities.
     """
     absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
-    size = np.asarray(absA.sum(axis=1)).ravel() * float(np.max(np.abs(x), initial=0.0))
+    top = max(1.0, float(np.max(np.abs(x), initial=0.0)))
+    size = np.asarray(absA.sum(axis=1)).ravel() * top
     scale = np.maximum(size + np.abs(qp.b), np.finfo(float).tiny)
     return float(np.max(np.abs(qp.A @ x - qp.b) / scale, initial=0.0))
 

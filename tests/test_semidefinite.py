@@ -238,3 +238,27 @@ def test_a_row_of_small_terms_is_met_on_its_own_scale():
     reference = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
     assert reference.found
     assert sol.obj == pytest.approx(reference.obj, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "P, rows",
+    [
+        (np.diag([1.0, 0.0]), {"A": np.array([[1.0, 2.0], [3.0, 4.0]]), "b": np.zeros(2)}),
+        (
+            np.diag([1.0, 2.0]),
+            {"G": np.array([[1.0, 2.0], [3.0, -4.0], [-1.0, 1.0]]), "h": np.zeros(3)},
+        ),
+    ],
+)
+def test_a_solution_at_the_origin_meets_the_row_test(P, rows):
+    """x* = 0 with b = 0 (or h = 0): the per-row test is at least 1 times tol in scale.
+
+    Its first version scaled each row by |A_i|_1 |x|_inf, which tends to 0
+    with x: rounding noise of 1e-23 in x left rows at 0.1 of that scale, and
+    these stalled (a review, session 15: 258 of 300 problems with G x <= 0
+    active at the origin).
+    """
+    problem = qpsolvers.Problem(P, np.array([0.3, 0.7]), lb=-np.ones(2), ub=np.ones(2), **rows)
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    np.testing.assert_allclose(sol.x, 0.0, atol=1e-12)
