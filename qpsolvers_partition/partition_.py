@@ -324,9 +324,13 @@ def _mask(indices, n: int, name: str) -> np.ndarray:
     idx = np.asarray(list(indices))
     if idx.size == 0:
         return np.zeros(n, dtype=bool)
-    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+    if idx.ndim != 1:
+        raise ValueError(f"{name} must be a flat list of indices, got shape {idx.shape}")
+    integral = np.issubdtype(idx.dtype, np.floating) and bool((idx == np.round(idx)).all())
+    if not (np.issubdtype(idx.dtype, np.integer) or integral):
         # Cast to int, 0.5 named variable 0, and a boolean mask variables 0 and 1.
         raise ValueError(f"{name} must be a list of integer indices, got {idx.dtype} entries")
+    idx = idx.astype(int)
     if idx.min() < 0 or idx.max() >= n:
         raise ValueError(f"{name} has an index outside [0, {n})")
     mask = np.zeros(n, dtype=bool)

@@ -243,8 +243,12 @@ def test_bad_initvals_and_active_set():
     for indices in ([0.5], np.ones(N, dtype=bool).tolist()):
         with pytest.raises(ValueError, match="^active_set.ub_indices must be a list of integer"):
             solve(problem, active_set=qpsolvers.ActiveSet(ub_indices=indices))
-    seeded = solve(problem, active_set=qpsolvers.ActiveSet(ub_indices=np.array([1, 2])))
-    assert seeded.found
+    with pytest.raises(ValueError, match="^active_set.lb_indices must be a flat list"):
+        solve(problem, active_set=qpsolvers.ActiveSet(lb_indices=[[0, 1]]))
+    # Integers in any numeric type are indices.
+    for indices in (np.array([1, 2]), [1.0, 2.0]):
+        seeded = solve(problem, active_set=qpsolvers.ActiveSet(ub_indices=indices))
+        assert seeded.found
 
 
 def test_sparse_diagonal_P_of_every_format():
