@@ -1,4 +1,4 @@
-"""Small nasty QPs against Clarabel and PIQP: ``python -m comparisons fuzz``.
+"""Small nasty QPs against Clarabel, PIQP and DAQP: ``python -m comparisons fuzz``.
 
 ``python -m comparisons fuzz [--seeds A:B] [--exponent E]``
 
@@ -7,14 +7,14 @@ with 1-4 inequalities; P diagonal, diagonal with zero entries, low-rank
 dense, or diagonal with entries 10^U(-E, E); rows duplicated, scaled by up
 to 1e+-6 or zeroed; fixed variables, infinite bounds, some right-hand sides
 moved off the feasible set; a quarter of them sparse. Partition runs at its
-defaults, the peers at 1e-10. Prints each seed where
+defaults, the peers at 1e-10 (DAQP 1e-12). Prints each seed where
 
 - ``wrong``: partition's answer leaves its rows (1e-9 of each row's own
   terms, not of the largest row's), its box or its inequalities, or has a
   higher objective (1e-6 relative) than a peer's answer that meets the same
   tests;
-- ``missed``: partition found nothing where both peers found an answer
-  that meets them;
+- ``missed``: partition found nothing where a peer found an answer that
+  meets them (the peers that did are named);
 - ``error``: an exception other than a ValueError for a nonconvex P.
 
 Exit status 1 if any answer is wrong. A nonconvex draw (low-rank P is
@@ -34,6 +34,7 @@ import scipy.sparse as spa
 PEERS = {
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+    "daqp": {"primal_tol": 1e-12, "dual_tol": 1e-12},
 }
 
 
@@ -141,7 +142,9 @@ def check(seed: int, exponent: float, peers: list[str]) -> tuple[str, str] | Non
             found.append((name, objective(pr, peer.x)))
     status = sol.extras.get("status")
     if not sol.found:
-        return ("missed", status) if len(found) == len(peers) else None
+        if not found:
+            return None
+        return "missed", f"{status}; found by {','.join(name for name, _ in found)}"
     if not feasible(pr, sol.x):
         return "wrong", f"{status}: x is not feasible"
     value = objective(pr, sol.x)
