@@ -659,7 +659,8 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     if x is None:
         return None
     c = qp.q + A.T @ y
-    grad = dual.curv.times(x) + c
+    Px = dual.curv.times(x)
+    grad = Px + c
     wrong = (part.lower & ~dual.curv.pinned & (grad < 0)) | (part.upper & (grad > 0))
     if (wrong & (np.abs(grad) > 1e-9 * (np.abs(c) + 1.0))).any():
         return None
@@ -670,7 +671,7 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     # of 9e-3 relative, reported optimal; stress profile). Per entry against
     # |A'||y| that passes, and against |c| it refuses exact answers whose
     # A'y cancels (|A'||y| = 1e8, c = 1e-8).
-    terms = (dual.curv.times(x), qp.q, c - qp.q)
+    terms = (Px, qp.q, c - qp.q)
     scale = max(1.0, *(float(np.max(np.abs(t), initial=0.0)) for t in terms))
     if float(np.max(np.abs(grad[free]), initial=0.0)) > 1e-9 * scale:
         return None

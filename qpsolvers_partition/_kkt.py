@@ -276,7 +276,7 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     if k + m > LSTSQ_MAX:
         return None
     dense = K.toarray() if sparse else K
-    for sol in (np.linalg.lstsq(dense, rhs, rcond=None)[0], _rows_first(H, A_F, top, bottom)):
+    for sol in (np.linalg.lstsq(dense, rhs, rcond=None)[0], _rows_first(dense, k, rhs)):
         if sol is None or not np.isfinite(sol).all():
             continue
         size = np.abs(dense) @ np.abs(sol) + np.abs(rhs)
@@ -285,8 +285,11 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
     return None
 
 
-def _rows_first(H, A_F, top: np.ndarray, bottom: np.ndarray) -> np.ndarray | None:
+def _rows_first(K: np.ndarray, k: int, rhs: np.ndarray) -> np.ndarray | None:
     """x_F from the rows alone when they fix it (A_F of full column rank), then y of least norm.
+
+    ``K`` is the dense [[H, A_F'], [A_F, 0]] with k free variables, ``rhs``
+    its (top, bottom).
 
     The least squares of the whole augmented matrix cuts its singular values
     at eps times the largest, a curvature: beside curvatures of 7e7 that cut
@@ -295,15 +298,13 @@ def _rows_first(H, A_F, top: np.ndarray, bottom: np.ndarray) -> np.ndarray | Non
     A_F' y = top - H x_F each keep their own scale. None when the rows do
     not fix x_F.
     """
-    A = A_F.toarray() if spa.issparse(A_F) else np.asarray(A_F)
-    k = A.shape[1]
+    A = K[k:, :k]
     if k == 0 or A.shape[0] < k:
         return None
-    x, _, rank, _ = np.linalg.lstsq(A, bottom, rcond=None)
+    x, _, rank, _ = np.linalg.lstsq(A, rhs[k:], rcond=None)
     if rank < k:
         return None
-    H = H.toarray() if spa.issparse(H) else np.asarray(H)
-    y = np.linalg.lstsq(A.T, top - H @ x, rcond=None)[0]
+    y = np.linalg.lstsq(A.T, rhs[:k] - K[:k, :k] @ x, rcond=None)[0]
     return np.concatenate([x, y])
 
 

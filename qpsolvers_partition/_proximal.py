@@ -183,12 +183,9 @@ def solve_proximal(
         moves = (None, None) if last is None else (point[0] - last[0], point[1] - last[1])
         # A move that raises the residual is no progress (a banded problem
         # travelled 170 outer steps so, its residual 2e-6 -> 4e-5).
-        travelling = (
-            ROUNDING_FLOOR * settings.tol < res < previous_res
-            and any(
-                _travelling(step, before, v)
-                for step, before, v in zip(moves, previous_moves, point[:2], strict=True)
-            )
+        travelling = ROUNDING_FLOOR * settings.tol < res < previous_res and any(
+            _travelling(step, before, v)
+            for step, before, v in zip(moves, previous_moves, point[:2], strict=True)
         )
         if best is None or res < 0.5 * best[0] or not floor:
             stalls, flat = 0, 0

@@ -53,10 +53,13 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     duality gap cannot see when the other bound is infinite, and each row's
     residual relative to its own terms (``row_residual``).
     """
-    z_box, kkt = kkt_point(qp, x, y, ~part.free)
+    A = qp.A
+    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
+    z_box, kkt = kkt_point(qp, x, y, ~part.free, products)
     Px = qp.diag * x if qp.diag is not None else qp.P @ x
     dual_scale = max(
-        1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, qp.A.T @ y, z_box))
+        1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, products[2], z_box))
     )
     sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / dual_scale
     return max(
@@ -64,12 +67,14 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
         kkt["dual_residual_rel"],
         kkt["duality_gap_rel"],
         sign,
-        row_residual(qp, x),
+        row_residual(absA, products[0], qp.b, x),
     )
 
 
-def row_residual(qp: BoxQP, x: np.ndarray) -> float:
+def row_residual(absA, residual: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
     """max_i |A_i x - b_i| / (|A_i|_1 max(1, |x|_inf) + |b_i|), each row on its own scale.
+
+    ``absA`` is |A| and ``residual`` A x - b.
 
     qpsolvers' primal residual is relative to the largest row term only: a
     row of terms 1e-5 beside one of 1e6 could then be off by 3% (a fuzzed
@@ -83,11 +88,10 @@ def row_residual(qp: BoxQP, x: np.ndarray) -> float:
     stalled). As in the definite path's bound, x includes the slacks of
     lifted inequalities.
     """
-    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
     top = max(1.0, float(np.max(np.abs(x), initial=0.0)))
     size = np.asarray(absA.sum(axis=1)).ravel() * top
-    scale = np.maximum(size + np.abs(qp.b), np.finfo(float).tiny)
-    return float(np.max(np.abs(qp.A @ x - qp.b) / scale, initial=0.0))
+    scale = np.maximum(size + np.abs(b), np.finfo(float).tiny)
+    return float(np.max(np.abs(residual) / scale, initial=0.0))
 
 
 def rows_met(qp: BoxQP, x: np.ndarray, tol: float) -> bool:
