@@ -7,7 +7,7 @@ plots; ``gate`` is the CI accuracy check (exit status 1 on violation);
 ``bench`` prints every speed ratio of the speed targets (comparisons/bench.py);
 ``near-limit`` is the stress run at the seed size (comparisons/near_limit.py);
 ``capacity`` times every bundled MyoSuite pose at capacity (comparisons/capacity.py);
-``fuzz`` checks small nasty QPs against Clarabel and PIQP (comparisons/fuzz.py).
+``fuzz`` checks small nasty QPs against Clarabel, PIQP and DAQP (comparisons/fuzz.py).
 """
 
 from __future__ import annotations
