@@ -251,10 +251,10 @@ SPARSE_P_DENSITY = 0.1
 def _with_sparse_P(qp, P: spa.csc_matrix):
     """The problem with a sparse P for the polish and crossover, if P is dense but sparse.
 
-    Validation stores a semidefinite P dense (the proximal loop's working form
-    needs it); each exact solve of the polish and crossover then indexed and
-    converted that dense P: 11 ms a solve on QSCSD8 (n = 2750, 4880 nonzeros),
-    2.2 s of its 6.8 s.
+    Validation stores a small or doubtful semidefinite P dense (until
+    session 16, every one); each exact solve of the polish and crossover then
+    indexed and converted that dense P: 11 ms a solve on QSCSD8 (n = 2750,
+    4880 nonzeros, then dense), 2.2 s of its 6.8 s.
     """
     if qp.P is None or spa.issparse(qp.P) or P.nnz > SPARSE_P_DENSITY * qp.n**2:
         return qp

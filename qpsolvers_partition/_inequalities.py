@@ -61,9 +61,11 @@ def lift_curvature(diag, P, p: int):
     """Curvature of (x, s): P on x, zero on the slacks."""
     if diag is not None:
         return np.concatenate([diag, np.zeros(p)]), None
+    if spa.issparse(P):  # the semidefinite paths take a sparse P as it is
+        return None, spa.block_diag([P, spa.csc_matrix((p, p))], format="csc")
     n = P.shape[0]
     lifted = np.zeros((n + p, n + p))
-    lifted[:n, :n] = P.toarray() if spa.issparse(P) else P
+    lifted[:n, :n] = P
     return None, lifted
 
 

@@ -101,6 +101,11 @@ INNER_ABS = 0.1
 INNER_MAX = 1e-6
 # Proximal weight of the multipliers relative to rho.
 DELTA = 1.0
+# A non-diagonal P whose working form has at most this fraction of n rows,
+# and at most this many, goes to the proximal loop before the augmented
+# Lagrangian (see ``alm_first``).
+LIFT_FRACTION = 0.1
+LIFT_ROWS_MAX = 1000
 # Above this many entries the lifted rows of a dense P are built sparse.
 LIFT_DENSE_ENTRIES = 4_000_000
 
@@ -249,9 +254,27 @@ LITTLE_SLACK = 0.05
 def alm_first(qp: BoxQP) -> bool:
     """Whether the augmented Lagrangian runs before the proximal loop.
 
-    It does for a non-diagonal P, and for a diagonal one with little slack.
+    It does for a diagonal P with little slack, and for a non-diagonal one
+    unless its lift is small (:func:`_small_lift`).
     """
-    return qp.diag is None or _little_slack(qp)
+    if qp.diag is not None:
+        return _little_slack(qp)
+    return not _small_lift(qp)
+
+
+def _small_lift(qp: BoxQP) -> bool:
+    """Whether few variables are curved and the working form has few rows.
+
+    The working form's Schur complement has m + rank(P) rows, at most m
+    plus the curved variables (rows of P that are not zero).
+    """
+    P = qp.P
+    if spa.issparse(P):
+        curved = int(np.count_nonzero(np.diff(spa.csr_matrix(P).indptr)))
+    else:
+        curved = int(np.count_nonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0))
+    rows = qp.m + curved
+    return rows <= LIFT_FRACTION * qp.n and rows <= LIFT_ROWS_MAX
 
 
 def _little_slack(qp: BoxQP) -> bool:
@@ -375,20 +398,22 @@ def working_form(qp: BoxQP) -> tuple[BoxQP, Lift]:
         curvature = np.zeros(n)
         curvature[curved] = floor
     r = factor.shape[0]
-    L_rows = np.zeros((r, n))
-    L_rows[:, curved] = factor
     # The rows of L' are dense: a sparse product A diag(w) A' over them costs
     # more than the dense one (and dense rows allow rank updates of S).
     sparse = spa.issparse(qp.A) if r == 0 else (m + r) * (n + r + m) > LIFT_DENSE_ENTRIES
     if sparse:
+        L = spa.csr_matrix(factor)  # its columns are the curved variables
+        L_rows = spa.csr_matrix((L.data, curved[L.indices], L.indptr), shape=(r, n))
         A = spa.bmat(
             [
                 [spa.csr_matrix(qp.A), spa.csr_matrix((m, r)), -spa.eye(m)],
-                [spa.csr_matrix(L_rows), -spa.eye(r), spa.csr_matrix((r, m))],
+                [L_rows, -spa.eye(r), spa.csr_matrix((r, m))],
             ],
             format="csr",
         )
     else:
+        L_rows = np.zeros((r, n))
+        L_rows[:, curved] = factor
         A = np.block(
             [
                 [qp.A.toarray() if spa.issparse(qp.A) else qp.A, np.zeros((m, r)), -np.eye(m)],

@@ -11,8 +11,9 @@ The m x m Schur complement S = A_F P_FF^-1 A_F' is read off the sparse factor
 of the bordered matrix [[P_FF, 0], [A_F, I]] (:func:`schur_complement`), and
 updated by rank-|changes| corrections while few variables change side.
 
-Only a clearly definite sparse P takes this path (:func:`definite_part`); a
-semidefinite one is analysed, and solved, dense as before.
+Only a clearly definite sparse P takes this path (:func:`definite_part`). A
+clearly semidefinite one (:func:`semidefinite_part`) stays sparse too, for
+the proximal loop and the augmented Lagrangian; any other is analysed dense.
 """
 
 from __future__ import annotations
@@ -289,18 +290,9 @@ def definite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix
     Hager's estimate, as LAPACK's dpocon) above ``singular_tol``. ``None``
     leaves the verdict, and the error messages, to the dense analysis.
     """
-    P = spa.csc_matrix(P)
-    scale = max(1.0, float(abs(P).max()))
-    if abs(P - P.T).max() > symmetry_tol * scale:
-        return None
-    P = spa.csc_matrix(0.5 * (P + P.T))
-    try:
-        lu = spla.splu(
-            P, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        )
-    except RuntimeError:  # an exactly zero pivot
-        return None
-    if not (lu.U.diagonal() > 0.0).all():
+    P = _symmetric_part(P, symmetry_tol)
+    lu = None if P is None else _positive_ldl(P)
+    if lu is None:
         return None
     n = P.shape[0]
     inverse = spla.LinearOperator(
@@ -309,3 +301,48 @@ def definite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix
     anorm = float(abs(P).sum(axis=0).max())
     rcond = 1.0 / (anorm * spla.onenormest(inverse))
     return P if rcond > singular_tol else None
+
+
+def semidefinite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix | None:
+    """The symmetric part of a sparse P as CSC when P is clearly semidefinite, else None.
+
+    Semidefinite means: symmetric to ``symmetry_tol`` (relative), and the
+    rows that are not zero (zero rows only add zero eigenvalues) form a
+    block whose L D L' factor, shifted by ``singular_tol`` times its largest
+    diagonal entry, has positive pivots: no eigenvalue is below minus that
+    shift, as in the dense analysis of a P whose Cholesky factor fails.
+    ``None`` leaves the verdict to the dense analysis.
+    """
+    P = _symmetric_part(P, symmetry_tol)
+    if P is None:
+        return None
+    P.eliminate_zeros()
+    curved = np.flatnonzero(np.diff(P.indptr))
+    block = spa.csc_matrix(P[curved][:, curved])
+    shift = singular_tol * float(block.diagonal().max(initial=0.0))
+    if shift <= 0.0:
+        return None
+    shifted = spa.csc_matrix(block + shift * spa.eye(curved.size, format="csc"))
+    return None if _positive_ldl(shifted) is None else P
+
+
+def _symmetric_part(P, symmetry_tol: float) -> spa.csc_matrix | None:
+    """(P + P') / 2 as CSC, or None when P is not symmetric to ``symmetry_tol`` (relative)."""
+    P = spa.csc_matrix(P)
+    scale = max(1.0, float(abs(P).max()))
+    if abs(P - P.T).max() > symmetry_tol * scale:
+        return None
+    return spa.csc_matrix(0.5 * (P + P.T))
+
+
+def _positive_ldl(M: spa.csc_matrix) -> spla.SuperLU | None:
+    """SuperLU's L D L' of M (minimum degree, diagonal pivots) if every pivot is positive."""
+    try:
+        lu = spla.splu(
+            M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
+    except RuntimeError:  # an exactly zero pivot
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c) or not (lu.U.diagonal() > 0.0).all():
+        return None
+    return lu

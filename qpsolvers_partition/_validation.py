@@ -17,7 +17,7 @@ from scipy.linalg import lapack
 from ._inequalities import Inequalities, lift_curvature, lift_matrix
 from ._kkt import cholesky
 from ._newton import _lean  # the compiled kernel, or None where it is not built
-from ._sparse_curvature import definite_part
+from ._sparse_curvature import definite_part, semidefinite_part
 
 Matrix = np.ndarray | spa.spmatrix | spa.sparray
 
@@ -220,12 +220,16 @@ def _curvature(P: Matrix) -> tuple[np.ndarray | None, np.ndarray | None, bool, f
         if not _stored_offdiagonal_nonzero(P):
             return _diagonal_curvature(P.diagonal().copy())
         # A definite P stays sparse (its box QPs factor sparse P_FF), unless
-        # it is small; a semidefinite or doubtful one gets the dense analysis
-        # below.
+        # it is small, and so does a clearly semidefinite one: densified, an
+        # LP-like P of n = 12,000 took 1.1 GB a copy, 3.3 GB at the peak. Any
+        # other gets the dense analysis below.
         if P.shape[0] > DENSE_P_MAX_N:
             definite = definite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
             if definite is not None:
                 return None, definite, False, 0.0
+            semidefinite = semidefinite_part(P, SYMMETRY_TOL, SINGULAR_TOL)
+            if semidefinite is not None:
+                return None, semidefinite, True, 0.0
         P = P.toarray()
     if not _offdiagonal_nonzero(P):
         return _diagonal_curvature(P.diagonal().copy())

@@ -7,6 +7,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from problems import definite_P, kkt_rel, qpsolvers_kkt_rel, solve
 
+from qpsolvers_partition._validation import normalize
+
 REFERENCE = "daqp" if "daqp" in qpsolvers.available_solvers else None
 
 
@@ -133,7 +135,7 @@ def test_shapes_without_other_constraints():
 
 
 def test_sparse_non_diagonal_P_with_inequalities():
-    """A sparse definite P stays sparse without G; with G it is lifted densely."""
+    """Below the dense size a sparse P is lifted dense, with the same answer."""
     for seed in range(3):
         dense = inequality_problem(seed, 30, 5, 8, dense_P=True, bounds=True)
         d = dense
@@ -141,6 +143,21 @@ def test_sparse_non_diagonal_P_with_inequalities():
         expected, got = solve(dense), solve(sparse)
         check_solution(sparse, got)
         np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-10)
+
+
+def test_large_sparse_P_with_inequalities_is_lifted_sparse():
+    """Above the dense size, the lifted P (zero on the slacks) stays sparse."""
+    n, p = 450, 30
+    B = spa.random(n, n, density=0.005, random_state=1, format="csc")
+    P = spa.csc_matrix(B @ B.T + 0.1 * spa.eye(n))
+    d = inequality_problem(0, n, 5, p, dense_P=False, bounds=True)
+    sparse = qpsolvers.Problem(P, d.q, d.G, d.h, d.A, d.b, d.lb, d.ub)
+    dense = qpsolvers.Problem(P.toarray(), d.q, d.G, d.h, d.A, d.b, d.lb, d.ub)
+    assert spa.issparse(normalize(*sparse.unpack()).P)
+    expected, got = solve(dense), solve(sparse)
+    check_solution(sparse, got)
+    np.testing.assert_allclose(got.x, expected.x, rtol=0, atol=1e-9)
+    assert qpsolvers_kkt_rel(got) <= 1e-9
 
 
 def test_equality_rows_that_fix_x_beside_inequalities():

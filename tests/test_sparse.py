@@ -124,6 +124,75 @@ def test_sparse_semidefinite_nondiagonal_P_is_analysed_dense():
     np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-10)
 
 
+def low_rank_problem(n: int, m: int, curved: int, seed: int) -> qpsolvers.Problem:
+    """Sparse P coupling ``curved`` variables in pairs (rank curved / 2), the rest LP-like."""
+    rng = np.random.default_rng(seed)
+    pairs = [rng.uniform(0.5, 2.0) * np.ones((2, 2)) for _ in range(curved // 2)]
+    P = spa.block_diag(pairs + [spa.csc_matrix((n - curved, n - curved))], format="csc")
+    A = spa.random(m, n, density=3.0 / m, random_state=seed, format="csc")
+    x = rng.uniform(0.0, 1.0, n)
+    q = rng.standard_normal(n)
+    return qpsolvers.Problem(P, q, A=A, b=A @ x, lb=np.zeros(n), ub=np.ones(n))
+
+
+def test_large_sparse_semidefinite_P_stays_sparse():
+    # Densified, this P alone would take 80 GB; its 100 curved variables decide.
+    problem = low_rank_problem(100_000, 10, 100, 0)
+    tracemalloc.start()
+    try:
+        qp = normalize(*problem.unpack())
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert qp.singular and spa.issparse(qp.P) and qp.nonconvexity == 0.0
+    data = problem.A.data.nbytes + problem.A.indices.nbytes + 5 * 100_000 * 8
+    assert peak <= 6 * data, peak
+
+
+def test_large_lp_like_problem_is_solved_in_bounded_memory():
+    # 100,000 variables, 100 of them curved, 10 rows: the proximal loop's
+    # working form has 60 rows (the augmented Lagrangian took O(n) Newton
+    # steps on such problems: 15 s at n = 20,000, 206 s here).
+    n = 100_000
+    problem = low_rank_problem(n, 10, 100, 1)
+    data = problem.A.data.nbytes + problem.A.indices.nbytes + 5 * n * 8
+    sol, peak = _solve_traced(problem)
+    assert sol.found, sol.extras
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+    assert peak <= 6 * data, peak
+
+
+def test_sparse_semidefinite_P_without_zero_rows_stays_sparse():
+    # Every variable curved, P = B B' of rank 400 < n: the shifted factor decides.
+    B = spa.random(500, 400, density=0.01, random_state=2, format="csc")
+    P = spa.csc_matrix(B @ B.T + spa.diags(np.r_[np.ones(400), np.zeros(100)]))
+    base = random_problem(0, 500, 20, load=3.0)
+    qp = normalize(*with_P(base, P, sparse=True).unpack())
+    assert qp.singular and spa.issparse(qp.P)
+    dense, sparse = solve(with_P(base, P, sparse=False)), solve(with_P(base, P, sparse=True))
+    assert dense.found and sparse.found
+    np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-9)
+    assert qpsolvers_kkt_rel(sparse) <= 1e-9
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_sparse_semidefinite_P_above_the_dense_size_matches_dense(seed):
+    sparse_problem = low_rank_problem(600, 20, 100, seed)
+    assert spa.issparse(normalize(*sparse_problem.unpack()).P)
+    dense_problem = dense_copy(sparse_problem)
+    sparse, dense = solve(sparse_problem), solve(dense_problem)
+    assert sparse.found and dense.found
+    np.testing.assert_allclose(sparse.x, dense.x, rtol=0, atol=1e-10)
+    assert kkt_rel(sparse) <= 1e-9
+
+
+def test_sparse_indefinite_P_with_zero_rows_is_still_refused():
+    P = spa.lil_matrix((500, 500))
+    P[0, 0], P[0, 1], P[1, 0], P[1, 1] = 1.0, 2.0, 2.0, 1.0  # eigenvalues 3 and -1
+    with pytest.raises(ValueError, match="not positive semidefinite"):
+        solve(qpsolvers.Problem(spa.csc_matrix(P), np.ones(500), lb=np.zeros(500)))
+
+
 def test_sparse_asymmetric_P_is_rejected():
     P = sparse_definite_P(0, 20, 0.1).tolil()
     P[0, 1] += 1.0
