@@ -45,6 +45,7 @@ import dataclasses
 
 import numpy as np
 import scipy.sparse as spa
+from scipy.linalg import lapack
 
 from . import _deadline
 from ._active_set import (
@@ -255,7 +256,7 @@ def alm_first(qp: BoxQP) -> bool:
     """Whether the augmented Lagrangian runs before the proximal loop.
 
     It does for a diagonal P with little slack, and for a non-diagonal one
-    unless its lift is small (:func:`_small_lift`).
+    unless its working form is small (:func:`_small_lift`).
     """
     if qp.diag is not None:
         return _little_slack(qp)
@@ -263,18 +264,23 @@ def alm_first(qp: BoxQP) -> bool:
 
 
 def _small_lift(qp: BoxQP) -> bool:
-    """Whether few variables are curved and the working form has few rows.
+    """Whether the working form has few rows: m + rank(P) small against n.
 
-    The working form's Schur complement has m + rank(P) rows, at most m
-    plus the curved variables (rows of P that are not zero).
+    The rank is bounded by the curved variables (rows of P that are not
+    zero); when that bound is too large, a dense P's rank is measured by
+    pivoted Cholesky, which stops after rank(P) columns: O(n^2 rank).
     """
+    room = min(LIFT_FRACTION * qp.n, LIFT_ROWS_MAX) - qp.m
+    if room < 1:
+        return False
     P = qp.P
     if spa.issparse(P):
-        curved = int(np.count_nonzero(np.diff(spa.csr_matrix(P).indptr)))
-    else:
-        curved = int(np.count_nonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0))
-    rows = qp.m + curved
-    return rows <= LIFT_FRACTION * qp.n and rows <= LIFT_ROWS_MAX
+        return int(np.count_nonzero(np.diff(spa.csr_matrix(P).indptr))) <= room
+    if int(np.count_nonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0)) <= room:
+        return True
+    top = float(P.diagonal().max(initial=0.0))
+    rank = lapack.dpstrf(P, tol=SINGULAR_TOL * top, lower=1)[2] if top > 0.0 else 0
+    return rank <= room
 
 
 def _little_slack(qp: BoxQP) -> bool:

@@ -20,6 +20,7 @@ whether the sparse S pays at all (:func:`sparse_gram_plan`).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +78,33 @@ def sparse_gram_plan(A) -> SparseGramPlan | None:
     if not spa.issparse(A) or A.shape[0] < SPARSE_MIN_ROWS:
         return None
     A = spa.csc_matrix(A)
+    key = _pattern_key(A)
+    if key not in _ORDERS:
+        if len(_ORDERS) >= ORDERS_KEPT:
+            del _ORDERS[next(iter(_ORDERS))]
+        _ORDERS[key] = _gram_order(A)
+    order = _ORDERS[key]
+    return None if order is None else SparseGramPlan(order, spa.csc_matrix(A[order]))
+
+
+# The orders (or dense verdicts) of the last few patterns of A. The proximal
+# loop solves each subproblem with the same A, its rows scaled afresh: with
+# 2000 sparse inequality rows the symbolic analysis took 0.7 s a subproblem,
+# to conclude each time that S is dense (3.5 s of a 7.5 s solve).
+_ORDERS: dict = {}
+ORDERS_KEPT = 4
+
+
+def _pattern_key(A: spa.csc_matrix) -> bytes:
+    """A digest of A's shape and sparsity pattern (not of its values)."""
+    digest = hashlib.blake2b(np.asarray(A.shape, dtype=np.int64).tobytes(), digest_size=16)
+    digest.update(A.indptr.tobytes())
+    digest.update(A.indices.tobytes())
+    return digest.digest()
+
+
+def _gram_order(A: spa.csc_matrix) -> np.ndarray | None:
+    """The fill-reducing order of A A' when a sparse S pays (see :func:`sparse_gram_plan`)."""
     m = A.shape[0]
     # A dense column makes A A' dense: the product alone would cost m^2.
     if float(np.sum(np.diff(A.indptr).astype(float) ** 2)) > m * m:
@@ -92,7 +120,7 @@ def sparse_gram_plan(A) -> SparseGramPlan | None:
         return None
     order = np.empty(m, dtype=int)
     order[lu.perm_c] = np.arange(m)
-    return SparseGramPlan(order, spa.csc_matrix(A[order]))
+    return order
 
 
 @dataclass

@@ -262,3 +262,26 @@ def test_a_solution_at_the_origin_meets_the_row_test(P, rows):
     sol = solve(problem)
     assert sol.found, sol.extras
     np.testing.assert_allclose(sol.x, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_low_rank_P_beside_few_rows_takes_the_proximal_loop_first(seed):
+    # rank(P) = 20 and m = 10 for n = 300: the working form has 30 rows, and
+    # the augmented Lagrangian, first before, took 263-376 Newton steps
+    # (0.5-0.9 s against 0.02 s).
+    rng = np.random.default_rng(seed)
+    n, m = 300, 10
+    F = rng.standard_normal((n, 20))
+    A = rng.standard_normal((m, n))
+    x = rng.uniform(0.0, 1.0, n)
+    problem = qpsolvers.Problem(
+        F @ F.T, rng.standard_normal(n), A=A, b=A @ x, lb=np.zeros(n), ub=np.ones(n)
+    )
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    assert "alm" not in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+    if PEER is not None:
+        peer = qpsolvers.solve_problem(problem, solver=PEER, **PEER_SETTINGS)
+        assert peer.found
+        assert abs(sol.obj - peer.obj) <= 1e-7 * max(1.0, abs(peer.obj))

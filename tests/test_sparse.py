@@ -590,3 +590,24 @@ def test_singular_diagonal_P_with_little_slack_goes_to_the_augmented_lagrangian(
     assert sol.found and "alm" in sol.extras["safeguards"]
     assert "proximal" not in sol.extras["safeguards"]
     _assert_matches_clarabel(problem, sol)
+
+
+def test_the_gram_plan_of_a_pattern_is_computed_once(monkeypatch):
+    # The proximal loop's subproblems share A (rows scaled afresh): the
+    # symbolic analysis of A A' ran once per subproblem, 0.7 s each with
+    # 2000 inequality rows.
+    from qpsolvers_partition import _sparse_schur
+
+    monkeypatch.setattr(_sparse_schur, "_ORDERS", {})
+    A = spa.random(600, 900, density=0.004, random_state=3, format="csr")
+    first = sparse_gram_plan(A)
+    calls = []
+    monkeypatch.setattr(_sparse_schur, "_gram_order", lambda M: calls.append(M))
+    again = sparse_gram_plan(spa.diags(np.linspace(1.0, 2.0, 600)) @ A)
+    assert calls == []
+    assert (first is None) == (again is None)
+    if first is not None:
+        np.testing.assert_array_equal(first.order, again.order)
+    other = spa.random(600, 900, density=0.004, random_state=4, format="csr")
+    sparse_gram_plan(other)
+    assert len(calls) == 1
