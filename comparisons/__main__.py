@@ -7,7 +7,8 @@ plots; ``gate`` is the CI accuracy check (exit status 1 on violation);
 ``bench`` prints every speed ratio of the speed targets (comparisons/bench.py);
 ``near-limit`` is the stress run at the seed size (comparisons/near_limit.py);
 ``capacity`` times every bundled MyoSuite pose at capacity (comparisons/capacity.py);
-``fuzz`` checks small nasty QPs against Clarabel, PIQP and DAQP (comparisons/fuzz.py).
+``fuzz`` checks small nasty QPs against Clarabel, PIQP and DAQP (comparisons/fuzz.py);
+``families`` times general QP families against Clarabel and PIQP (comparisons/families.py).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from . import (
     capacity,
     corpora,
     environment,
+    families,
     fuzz,
     gait,
     gate,
@@ -39,6 +41,7 @@ PASSTHROUGH = {
     "near-limit": near_limit.main,
     "capacity": capacity.main,
     "fuzz": fuzz.main,
+    "families": families.main,
 }
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"

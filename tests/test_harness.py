@@ -275,3 +275,15 @@ def test_fuzz_command_checks_partition_against_the_peers(capsys, monkeypatch):
     monkeypatch.setattr(fuzz, "feasible", lambda pr, x: False)
     assert fuzz.main(["--seeds", "1322:1323"]) == 1
     assert "seed 1322: wrong" in capsys.readouterr().out
+
+
+def test_families_command_checks_partition_against_the_peers(capsys, monkeypatch):
+    from comparisons import families
+
+    assert families.main(["--seeds", "1", "--only", "lp,low-rank-dense,portfolio"]) == 0
+    out = capsys.readouterr().out
+    assert "low-rank-dense" in out and "wrong answers: 0" in out
+    # A wrong answer is reported, and sets the exit status.
+    monkeypatch.setattr(families, "feasible", lambda pr, x: False)
+    assert families.main(["--seeds", "1", "--only", "lp"]) == 1
+    assert "wrong answers: 1" in capsys.readouterr().out
