@@ -64,6 +64,18 @@ def banded(rng, seed):
     )
 
 
+def small_inequalities(rng, seed):
+    """Dense definite P, n = 10, 2 rows, 20 inequalities, bounds [-3, 3]: qpsolvers' usual size."""
+    n, m, p = 10, 2, 20
+    B = rng.standard_normal((n, n))
+    G, A = rng.standard_normal((p, n)), rng.standard_normal((m, n))
+    x = rng.standard_normal(n)
+    lb, ub = -3 * np.ones(n), 3 * np.ones(n)
+    P = B @ B.T / n + 0.1 * np.eye(n)
+    h = G @ x + rng.uniform(0, 1, p)
+    return qpsolvers.Problem(P, 5 * rng.standard_normal(n), G=G, h=h, A=A, b=A @ x, lb=lb, ub=ub)
+
+
 def low_rank_dense(rng, seed):
     """Dense P of rank 20, n = 300, 10 rows, bounds [0, 1]."""
     n, m = 300, 10
@@ -144,6 +156,7 @@ FAMILIES = {
     f.__name__.replace("_", "-"): f
     for f in (
         lp,
+        small_inequalities,
         dense_inequalities,
         banded,
         low_rank_dense,

@@ -138,7 +138,7 @@ def solve_proximal(
     anchor = np.clip(np.zeros(qp.n) if x0 is None else x0, qp.lb, qp.ub)
     if seed is not None:
         # A warm start on the right partition needs no proximal step at all.
-        seeded = _polish_seed(qp, anchor, seed, settings)
+        seeded = polish_seed(qp, anchor, seed, settings)
         if seeded is not None:
             return seeded, {"proximal_iterations": 0, "rho": 0.0}
     if alm_first(qp):
@@ -308,7 +308,7 @@ def _exact_polish(qp: BoxQP, point: tuple, part: Partition, tol: float) -> tuple
     return (*direct, pres) if pres < found[2] else found
 
 
-def _polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) -> Result | None:
+def polish_seed(qp: BoxQP, x: np.ndarray, seed: Partition, settings: Settings) -> Result | None:
     """The exact KKT solution on the seeded partition, if it meets ``tol``."""
     part = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, x))

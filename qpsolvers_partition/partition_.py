@@ -25,8 +25,9 @@ from ._active_set import BUDGET_MIN_ITER, RANK_DEFICIENT, Result, Settings, solv
 from ._alm import solve_alm
 from ._box import Partition
 from ._deadline import OutOfTime, deadline
+from ._dual_active_set import solve_dual_active_set
 from ._inequalities import lift_point, row_multipliers
-from ._proximal import alm_first, solve_proximal
+from ._proximal import alm_first, polish_seed, solve_proximal
 from ._residuals import kkt_point
 from ._validation import BoxQP, check_settings, normalize, refuse_complex
 from ._weakly_convex import solve_weakly_convex
@@ -168,7 +169,22 @@ def solve_with_curvature(
 
 
 def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tuple[Result, dict]:
-    """The path of the problem's curvature: weakly nonconvex, semidefinite or definite."""
+    """The path of the problem's curvature: weakly nonconvex, semidefinite or definite.
+
+    Small dense problems with inequalities and a definite P first try the
+    dual active-set method (``_dual_active_set``), whose answer is verified;
+    a warm start (``seed``) is polished before it, as the proximal loop would.
+    """
+    if qp.ineq is not None and not qp.nonconvexity:
+        if seed is not None:
+            anchor = _anchor(qp, initvals)
+            start = np.clip(np.zeros(qp.n) if anchor is None else anchor, qp.lb, qp.ub)
+            seeded = polish_seed(qp, start, seed, options)
+            if seeded is not None:
+                return seeded, {"proximal_iterations": 0, "rho": 0.0}
+        found = solve_dual_active_set(qp, options.tol)
+        if found is not None:
+            return found, {}
     if qp.nonconvexity:
         return solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
     if qp.singular:

@@ -108,8 +108,10 @@ def test_a_repeated_frame_with_inequalities_is_warm():
     )
     solver = PartitionSolver()
     cold, warm = solver.solve(problem), solver.solve(problem)
-    assert cold.found and cold.extras["proximal_iterations"] > 0
+    assert cold.found and "dual_active_set" in cold.extras["safeguards"]
+    # The previous frame's active set is polished at once: no step at all.
     assert warm.found and warm.extras["proximal_iterations"] == 0
+    assert warm.extras["iterations"] == 0
     np.testing.assert_allclose(warm.x, cold.x, atol=1e-10, rtol=0)
 
 

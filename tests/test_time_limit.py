@@ -55,8 +55,13 @@ PATHS = {
     "proximal loop": lambda: semidefinite_problem(dense=False),
     "augmented Lagrangian": lambda: semidefinite_problem(dense=True),
     "weakly nonconvex": weakly_nonconvex_problem,
+    # Goldfarb and Idnani's dual active set (definite P, small and dense).
     "inequalities": lambda: qpsolvers.Problem(
         np.eye(3), -np.ones(3), G=np.ones((1, 3)), h=np.ones(1), lb=np.zeros(3)
+    ),
+    # The lifted problem (slacks without curvature) of a semidefinite P.
+    "inequalities, semidefinite P": lambda: qpsolvers.Problem(
+        np.diag([1.0, 1.0, 0.0]), -np.ones(3), G=np.ones((1, 3)), h=np.ones(1), lb=np.zeros(3)
     ),
 }
 

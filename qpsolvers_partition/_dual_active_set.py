@@ -1,0 +1,246 @@
+"""Goldfarb and Idnani's dual active-set method, for small dense QPs with inequalities.
+
+Every other path lifts G x <= h to G x + s = h, s >= 0 (``_inequalities``):
+the slacks have no curvature, so P turns singular and the problem goes to the
+augmented Lagrangian or the proximal loop, whose sparse machinery costs
+milliseconds even on qpsolvers' three-variable README example (5.3 ms, DAQP
+0.02 ms). Where P is definite on x and the problem is small and dense, this
+module finds the active set instead, as quadprog does: it starts from the
+minimiser under the equality rows alone, adds the most violated inequality
+(bounds count as rows), and moves x and the multipliers along the direction
+that keeps every active row tight and the multipliers of the active
+inequalities nonnegative, dropping a row whose multiplier reaches zero first.
+Each step raises the dual objective, so no active set repeats and the method
+ends (Goldfarb and Idnani, Math. Programming 27, 1983).
+
+The answer is not its iterate: the active set becomes a partition of the
+lifted problem, which the polish solves exactly (``_polish``), and it is
+accepted only if its relative residuals meet ``tol``. Anything else (P not
+definite, rows dependent, an infeasible-looking step, the step limit, a
+polish that misses) returns None and the usual path runs, with its
+certificates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as spa
+from scipy.linalg import lapack
+
+from . import _deadline
+from ._active_set import Result
+from ._box import Partition
+from ._polish import polish
+from ._residuals import partition_residual
+from ._validation import BoxQP
+
+# Largest number of original variables, and of inequality rows (bounds
+# included), on this path: each step solves with the active rows' m x m
+# Schur complement, rebuilt when the active set changes.
+MAX_N = 200
+MAX_ROWS = 600
+# Violation of a row, relative to its terms, treated as rounding.
+VIOLATION_TOL = 1e-13
+# Diagonal of the pivoted QR of E', relative to its largest, below which a
+# row counts as dependent on the others.
+RANK_TOL = 1e-12
+# A polish's residual that no other polish is tried to improve on.
+EXACT = 1e-14
+# Steps allowed, per inequality row.
+STEPS_PER_ROW = 3
+
+
+def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
+    """The exact solution of a small dense QP with inequalities, or None (use another path)."""
+    ineq = qp.ineq
+    if ineq is None or qp.nonconvexity or ineq.n > MAX_N:
+        return None
+    n, k = ineq.n, ineq.kept.size
+    m = qp.m - k
+    lb, ub = qp.lb[:n], qp.ub[:n]
+    if qp.diag is not None:
+        P = np.diag(qp.diag[:n])
+    elif spa.issparse(qp.P):
+        return None
+    else:
+        P = qp.P[:n, :n]
+    _deadline.check()
+    L, info = lapack.dpotrf(P, lower=1, clean=1)
+    if info != 0 or L.diagonal().min(initial=1.0) ** 2 <= 1e-12 * P.diagonal().max(initial=1.0):
+        return None
+    A = qp.A.toarray() if spa.issparse(qp.A) else qp.A
+    pinned = lb == ub
+    E = np.vstack([A[:m, :n], np.eye(n)[pinned]])
+    keep = _independent_rows(E)
+    E, e = E[keep], np.concatenate([qp.b[:m], lb[pinned]])[keep]
+    C, c, kind = _inequality_rows(A[m:, :n], qp.b[m:], lb, ub, pinned)
+    if C.shape[0] > MAX_ROWS:
+        return None
+    found = _goldfarb_idnani(L, qp.q[:n], E, e, C, c, STEPS_PER_ROW * C.shape[0] + 10)
+    if found is None:
+        return None
+    x, u, active, steps = found
+    part = _partition(qp, n, m, active, kind, pinned)
+    s = np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0)
+    # Multipliers of the lifted rows: equalities kept, then the active rows of G.
+    y = np.zeros(qp.m)
+    rows = keep < m
+    y[keep[rows]] = u[: keep.size][rows]
+    for j, multiplier in zip(active, u[keep.size :], strict=True):
+        if kind[j] >= 0:
+            y[m + kind[j]] = multiplier
+    lifted = np.concatenate([x, np.where(part.lower[n:], 0.0, s)])
+    # The direct solve first (it rounds best, 1.8e-14 against 9e-13 seen for
+    # the refinement from y), then the refinement from y, which also solves
+    # systems made singular by dependent rows.
+    best, residual = None, np.inf
+    for start in (None, y):
+        polished = polish(qp, lifted, part, start)
+        if polished is not None:
+            found = partition_residual(qp, *polished, part)
+            if found < residual:
+                best, residual = polished, found
+        if residual <= EXACT:
+            break
+    if best is None or not residual <= tol:
+        return None
+    return Result("optimal", *best, steps, part, ["dual_active_set"], residual=residual)
+
+
+def _independent_rows(E: np.ndarray) -> np.ndarray:
+    """Indices of a largest set of linearly independent rows of E (pivoted QR of E').
+
+    The rows left out are combinations of the kept ones: consistent or not,
+    the polish of the whole lifted problem, which has them all, decides.
+    """
+    if E.shape[0] == 0:
+        return np.zeros(0, dtype=int)
+    _, R, order = scipy.linalg.qr(E.T, mode="economic", pivoting=True)
+    diagonal = np.abs(np.diag(R))
+    rank = int(np.count_nonzero(diagonal > RANK_TOL * diagonal.max(initial=0.0)))
+    return np.sort(order[:rank])
+
+
+def _inequality_rows(G, h, lb, ub, pinned):
+    """Rows C x <= c: G, then x_i <= ub_i and -x_i <= -lb_i; ``kind`` names each row.
+
+    ``kind`` holds the row of G (>= 0), or -1 - i for an upper bound of x_i
+    and -1 - n - i for a lower one. Pinned variables are equality rows.
+    """
+    n = lb.size
+    upper = np.flatnonzero(np.isfinite(ub) & ~pinned)
+    lower = np.flatnonzero(np.isfinite(lb) & ~pinned)
+    eye = np.eye(n)
+    C = np.vstack([G, eye[upper], -eye[lower]])
+    c = np.concatenate([h, ub[upper], -lb[lower]])
+    kind = np.concatenate([np.arange(G.shape[0]), -1 - upper, -1 - n - lower])
+    return C, c, kind
+
+
+def _partition(qp: BoxQP, n: int, m: int, active: list, kind: np.ndarray, pinned) -> Partition:
+    """The lifted problem's partition: active bounds of x, and slacks of active rows at 0."""
+    lower = np.zeros(qp.n, dtype=bool)
+    upper = np.zeros(qp.n, dtype=bool)
+    lower[:n] = pinned
+    for j in active:
+        row = int(kind[j])
+        if row >= 0:
+            lower[n + row] = True
+        elif row >= -n:
+            upper[-1 - row] = True
+        else:
+            lower[-1 - n - row] = True
+    return Partition(lower, upper & ~lower)
+
+
+def _goldfarb_idnani(L, q, E, e, C, c, max_steps: int):
+    """(x, u, active rows, steps) of min 1/2 x'LL'x + q'x, E x = e, C x <= c; or None.
+
+    ``u`` holds the multipliers of E's rows, then those of the active rows.
+
+    None when the equality rows are dependent, the problem looks infeasible
+    or ``max_steps`` pass: the caller's other paths decide those.
+    """
+    eq = E.shape[0]
+    # J = L^-1 N' for the active rows N (equalities first): S = J'J; W holds
+    # L^-1 C' for every inequality row.
+    J_eq = _lower_solve(L, E.T) if E.shape[0] else np.zeros((E.shape[1], 0))
+    active: list = []
+    x, u = _constrained_minimiser(L, q, J_eq, e, E)
+    if x is None:
+        return None
+    row_size = np.abs(C) @ np.ones(C.shape[1])
+    W = _lower_solve(L, C.T) if C.shape[0] else np.zeros((C.shape[1], 0))
+    steps = 0
+    while True:
+        violation = C @ x - c
+        scale = row_size * float(np.abs(x).max(initial=0.0)) + np.abs(c) + np.finfo(float).tiny
+        relative = violation / scale
+        relative[active] = -np.inf
+        j = int(np.argmax(relative)) if relative.size else -1
+        if j < 0 or relative[j] <= VIOLATION_TOL:
+            return x, u, active, steps
+        w = W[:, j]
+        lam_j = 0.0
+        while True:
+            steps += 1
+            if steps > max_steps:
+                return None
+            _deadline.check()
+            J = np.hstack([J_eq, W[:, active]]) if active else J_eq
+            if J.shape[1]:
+                S = J.T @ J
+                factor, info = lapack.dpotrf(S, lower=1, clean=1)
+                if info != 0:
+                    return None
+                r = lapack.dpotrs(factor, J.T @ w, lower=1)[0]
+                d = _upper_solve(L, J @ r - w)
+            else:
+                r = np.zeros(0)
+                d = _upper_solve(L, -w)
+            slope = float(C[j] @ d)
+            gap = float(C[j] @ x - c[j])
+            full = gap / -slope if slope < -1e-14 * float(w @ w) else np.inf
+            ineq_r = r[eq:]
+            lam = u[eq:]
+            blocking = np.flatnonzero(ineq_r > 0.0)
+            partial, drop = np.inf, -1
+            if blocking.size:
+                ratios = lam[blocking] / ineq_r[blocking]
+                drop = int(blocking[np.argmin(ratios)])
+                partial = float(ratios.min())
+            t = min(full, partial)
+            if not np.isfinite(t):
+                return None  # no step restores row j: infeasible, for the usual path to prove
+            x = x + t * d
+            u = u - t * r
+            lam_j += t
+            if full <= partial:
+                active.append(j)
+                u = np.concatenate([u, [lam_j]])
+                break
+            del active[drop]
+            u = np.delete(u, eq + drop)
+
+
+def _constrained_minimiser(L, q, J_eq, e, E):
+    """x minimising 1/2 x'LL'x + q'x with E x = e, and its multipliers u; or (None, None)."""
+    x = -_upper_solve(L, _lower_solve(L, q))
+    if E.shape[0] == 0:
+        return x, np.zeros(0)
+    S = J_eq.T @ J_eq
+    factor, info = lapack.dpotrf(S, lower=1, clean=1)
+    if info != 0:
+        return None, None
+    # P x + q + E'u = 0, E x = e: S u = -(e - E x_0) with x_0 the free minimiser.
+    u = lapack.dpotrs(factor, -(e - E @ x), lower=1)[0]
+    return x - _upper_solve(L, J_eq @ u), u
+
+
+def _lower_solve(L, B):
+    return lapack.dtrtrs(L, B, lower=1)[0]
+
+
+def _upper_solve(L, B):
+    return lapack.dtrtrs(L, B, lower=1, trans=1)[0]

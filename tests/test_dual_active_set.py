@@ -1,0 +1,118 @@
+"""Small dense QPs with inequalities: Goldfarb-Idnani's active set, verified by the polish."""
+
+import numpy as np
+import pytest
+import qpsolvers
+from hypothesis import given
+from hypothesis import strategies as st
+from problems import qpsolvers_kkt_rel, solve
+
+from qpsolvers_partition import _dual_active_set
+from qpsolvers_partition._validation import normalize
+
+REFERENCE = "daqp" if "daqp" in qpsolvers.available_solvers else None
+
+
+def readme_problem() -> qpsolvers.Problem:
+    """The example of qpsolvers' README."""
+    M = np.array([[1.0, 2.0, 0.0], [-8.0, 3.0, 2.0], [0.0, 1.0, 1.0]])
+    G = np.array([[1.0, 2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, 2.0, -1.0]])
+    return qpsolvers.Problem(
+        M.T @ M,
+        np.array([3.0, 2.0, 3.0]) @ M,
+        G=G,
+        h=np.array([3.0, 2.0, -2.0]),
+        A=np.array([[1.0, 1.0, 1.0]]),
+        b=np.array([1.0]),
+    )
+
+
+def test_the_qpsolvers_readme_example():
+    sol = solve(readme_problem())
+    assert sol.found and sol.extras["safeguards"] == ["dual_active_set"]
+    # qpsolvers' README prints x = [0.30769231, -0.69230769, 1.38461538] (9/13 ...).
+    np.testing.assert_allclose(sol.x, [4 / 13, -9 / 13, 18 / 13], rtol=0, atol=1e-14)
+    assert qpsolvers_kkt_rel(sol) <= 1e-14
+    assert (sol.z >= 0.0).all() and sol.extras["active_set"].G_indices == [1]
+
+
+def dense_problem(seed: int, n: int, m: int, p: int, dependent: bool, bounds: bool):
+    """A feasible strictly convex QP: dense P, m rows (one a sum of two others), p inequalities."""
+    rng = np.random.default_rng(seed)
+    B = rng.standard_normal((n, n))
+    P = B @ B.T / n + 0.1 * np.eye(n)
+    x = rng.uniform(-1.0, 1.0, n)
+    A = rng.standard_normal((m, n))
+    if dependent and m >= 3:
+        A[2] = A[0] + A[1]
+    G = rng.standard_normal((p, n))
+    h = G @ x + rng.uniform(0.0, 1.0, p) * (rng.random(p) < 0.7)
+    lb = x - rng.uniform(0.0, 1.0, n) if bounds else None
+    ub = x + rng.uniform(0.0, 1.0, n) if bounds else None
+    q = 10.0 * rng.standard_normal(n)
+    return qpsolvers.Problem(
+        P, q, G=G, h=h, A=A if m else None, b=A @ x if m else None, lb=lb, ub=ub
+    )
+
+
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 40),
+    m=st.integers(0, 6),
+    p=st.integers(1, 60),
+    dependent=st.booleans(),
+    bounds=st.booleans(),
+)
+def test_random_dense_problems_agree_with_daqp(seed, n, m, p, dependent, bounds):
+    problem = dense_problem(seed, n, min(m, n - 1), p, dependent, bounds)
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    assert qpsolvers_kkt_rel(sol) <= 1e-12
+    assert (sol.z >= 0.0).all()
+    if REFERENCE is not None:
+        ref = qpsolvers.solve_problem(problem, solver=REFERENCE, primal_tol=1e-12, dual_tol=1e-12)
+        assert ref.found
+        assert np.abs(sol.x - ref.x).max() <= 1e-8 * max(1.0, np.abs(ref.x).max())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_dependent_equality_rows_keep_the_fast_path(seed):
+    problem = dense_problem(seed, 20, 5, 30, dependent=True, bounds=True)
+    sol = solve(problem)
+    assert sol.found and "dual_active_set" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-12
+
+
+def test_an_infeasible_problem_is_left_to_the_certified_path():
+    # x0 + x1 <= -1 and x0 + x1 >= 1: no step restores the second row.
+    G = np.array([[1.0, 1.0], [-1.0, -1.0]])
+    problem = qpsolvers.Problem(np.eye(2), np.zeros(2), G=G, h=-np.ones(2))
+    assert _dual_active_set.solve_dual_active_set(normalize(*problem.unpack()), 1e-12) is None
+    sol = solve(problem)
+    assert not sol.found and sol.extras["status"] == "primal_infeasible"
+
+
+def test_a_semidefinite_P_is_left_to_the_proximal_path():
+    problem = qpsolvers.Problem(
+        np.diag([1.0, 0.0]), np.array([0.0, -1.0]), G=np.array([[0.0, 1.0]]), h=np.ones(1)
+    )
+    assert _dual_active_set.solve_dual_active_set(normalize(*problem.unpack()), 1e-12) is None
+    sol = solve(problem)
+    assert sol.found and "dual_active_set" not in sol.extras["safeguards"]
+    np.testing.assert_allclose(sol.x, [0.0, 1.0], atol=1e-12)
+
+
+def test_a_wrong_active_set_is_not_accepted(monkeypatch):
+    # Whatever the iteration ends with, only a verified polish is returned.
+    real = _dual_active_set._goldfarb_idnani
+
+    def forgetful(*args):
+        x, u, active, steps = real(*args)
+        return x, u[: u.size - len(active)], [], steps
+
+    monkeypatch.setattr(_dual_active_set, "_goldfarb_idnani", forgetful)
+    qp = normalize(*readme_problem().unpack())
+    assert _dual_active_set.solve_dual_active_set(qp, 1e-12) is None
+    sol = solve(readme_problem())
+    assert sol.found and "dual_active_set" not in sol.extras["safeguards"]
+    np.testing.assert_allclose(sol.x, [4 / 13, -9 / 13, 18 / 13], rtol=0, atol=1e-12)
