@@ -5,7 +5,8 @@
 Beyond muscles: the structures a qpsolvers backend meets elsewhere (LPs,
 inequalities, low-rank and banded curvature, many sparse rows, portfolios),
 a few seconds each. For every family and seed it prints the time of each
-solver (one call, peers at the "high" settings of ``comparisons/solvers.py``,
+solver (the median of up to 15 calls while they take under 0.05 s in all,
+else one call; peers at the "high" settings of ``comparisons/solvers.py``,
 partition at its defaults), the fastest peer's time over partition's (above
 1: partition faster) and partition's objective relative to the best peer's.
 A ``wrong`` line is an answer whose objective is 1e-6 (relative) above a
@@ -62,6 +63,15 @@ def banded(rng, seed):
     return qpsolvers.Problem(
         P, 3 * rng.standard_normal(n), A=A, b=A @ x, lb=np.zeros(n), ub=np.ones(n)
     )
+
+
+def readme_example(rng, seed):
+    """qpsolvers' README example: n = 3, one row, three inequalities (the same every seed)."""
+    M = np.array([[1.0, 2.0, 0.0], [-8.0, 3.0, 2.0], [0.0, 1.0, 1.0]])
+    G = np.array([[1.0, 2.0, 1.0], [2.0, 0.0, 1.0], [-1.0, 2.0, -1.0]])
+    q = np.array([3.0, 2.0, 3.0]) @ M
+    h = np.array([3.0, 2.0, -2.0])
+    return qpsolvers.Problem(M.T @ M, q, G=G, h=h, A=np.ones((1, 3)), b=np.array([1.0]))
 
 
 def small_inequalities(rng, seed):
@@ -156,6 +166,7 @@ FAMILIES = {
     f.__name__.replace("_", "-"): f
     for f in (
         lp,
+        readme_example,
         small_inequalities,
         dense_inequalities,
         banded,
@@ -191,17 +202,25 @@ def feasible(problem: qpsolvers.Problem, x: np.ndarray, tol: float = 1e-9) -> bo
 
 
 def timed(problem: qpsolvers.Problem, solver: str):
-    """(solution or None, seconds) of one call."""
+    """(solution or None, seconds): the median of calls for SHORT s, else one call."""
     kwargs = {} if solver == "partition" else settings_for(solver, HIGH)
-    start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
-        except Exception:  # a peer's failure is reported as not found
-            sol = None
-    seconds = time.perf_counter() - start
-    return (sol if sol is not None and sol.found else None), seconds
+    times: list = []
+    while len(times) < REPEATS and sum(times) < SHORT:
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
+            except Exception:  # a peer's failure is reported as not found
+                sol = None
+        times.append(time.perf_counter() - start)
+    return (sol if sol is not None and sol.found else None), float(np.median(times))
+
+
+# Calls are repeated, up to REPEATS, while their total stays below SHORT
+# seconds: sub-millisecond solves are timed by a median, long ones once.
+REPEATS = 15
+SHORT = 0.05
 
 
 def main(argv=None) -> int:
@@ -214,8 +233,8 @@ def main(argv=None) -> int:
     names = [s for s in args.only.split(",") if s] or list(FAMILIES)
     peers = [s for s in PEERS if s in qpsolvers.available_solvers]
     print(
-        f"{'family':20s} seed  partition  "
-        + "  ".join(f"{s:>9s}" for s in peers)
+        f"{'family':20s} seed    partition  "
+        + "  ".join(f"{s:>11s}" for s in peers)
         + "  ratio  objective"
     )
     wrong, ratios = 0, []
@@ -233,7 +252,7 @@ def main(argv=None) -> int:
             ratio = min(times) / t if times else math.nan
             ratios.append(ratio)
             cells = "  ".join(
-                f"{found[s][1]:8.3f}s" if found[s][0] is not None else f"{'fail':>9s}"
+                f"{1e3 * found[s][1]:9.2f}ms" if found[s][0] is not None else f"{'fail':>11s}"
                 for s in peers
             )
             if sol is None:
@@ -245,7 +264,7 @@ def main(argv=None) -> int:
                 bad = not feasible(problem, sol.x) or above > 1e-6
                 wrong += bad
                 verdict = f"{above:+.1e}" + ("  wrong" if bad else "")
-            shown = f"{t:8.3f}s" if sol is not None else f"{'fail':>9s}"
+            shown = f"{1e3 * t:9.2f}ms" if sol is not None else f"{'fail':>11s}"
             print(f"{name:20s} {seed:4d}  {shown}  {cells}  {ratio:5.2f}  {verdict}", flush=True)
     finite = [r for r in ratios if np.isfinite(r)]
     if finite:
