@@ -36,15 +36,21 @@ from ._residuals import partition_residual
 from ._validation import BoxQP
 
 # Largest number of original variables, and of inequality rows (bounds
-# included), on this path: each step solves with the active rows' m x m
-# Schur complement, rebuilt when the active set changes.
-MAX_N = 200
-MAX_ROWS = 600
+# included), on this path: n = 500 with 1000 rows took 1.7 s (806 steps;
+# the slack path 22.6 s, PIQP 0.18 s), n = 300 with 200 rows 70 ms (the
+# slack path 300 ms).
+MAX_N = 500
+MAX_ROWS = 1000
 # Violation of a row, relative to its terms, treated as rounding.
 VIOLATION_TOL = 1e-13
 # Diagonal of the pivoted QR of E', relative to its largest, below which a
 # row counts as dependent on the others.
 RANK_TOL = 1e-12
+# New pivot of S, relative to the squared norm of its column, below which
+# an active row counts as dependent on the others.
+PIVOT_TOL = 1e-14
+# Active rows up to which a leaving row's S is refactored rather than updated.
+REFACTOR_MAX = 64
 # A polish's residual that no other polish is tried to improve on.
 EXACT = 1e-14
 # Steps allowed, per inequality row.
@@ -163,13 +169,14 @@ def _goldfarb_idnani(L, q, E, e, C, c, max_steps: int):
     or ``max_steps`` pass: the caller's other paths decide those.
     """
     eq = E.shape[0]
-    # J = L^-1 N' for the active rows N (equalities first): S = J'J; W holds
-    # L^-1 C' for every inequality row.
+    # W holds L^-1 C' for every inequality row: the columns of J that rows
+    # bring when they become active.
     J_eq = _lower_solve(L, E.T) if E.shape[0] else np.zeros((E.shape[1], 0))
-    active: list = []
     x, u = _constrained_minimiser(L, q, J_eq, e, E)
     if x is None:
         return None
+    factor = ActiveFactor(J_eq, C.shape[0])
+    active: list = []
     row_size = np.abs(C) @ np.ones(C.shape[1])
     W = _lower_solve(L, C.T) if C.shape[0] else np.zeros((C.shape[1], 0))
     steps = 0
@@ -188,26 +195,17 @@ def _goldfarb_idnani(L, q, E, e, C, c, max_steps: int):
             if steps > max_steps:
                 return None
             _deadline.check()
-            J = np.hstack([J_eq, W[:, active]]) if active else J_eq
-            if J.shape[1]:
-                S = J.T @ J
-                factor, info = lapack.dpotrf(S, lower=1, clean=1)
-                if info != 0:
-                    return None
-                r = lapack.dpotrs(factor, J.T @ w, lower=1)[0]
-                d = _upper_solve(L, J @ r - w)
-            else:
-                r = np.zeros(0)
-                d = _upper_solve(L, -w)
+            r, Jr = factor.project(w)
+            d = _upper_solve(L, Jr - w)
+            # C_j d = -(w'w - w'J S^-1 J'w): minus the new pivot of S.
             slope = float(C[j] @ d)
             gap = float(C[j] @ x - c[j])
             full = gap / -slope if slope < -1e-14 * float(w @ w) else np.inf
             ineq_r = r[eq:]
-            lam = u[eq:]
             blocking = np.flatnonzero(ineq_r > 0.0)
             partial, drop = np.inf, -1
             if blocking.size:
-                ratios = lam[blocking] / ineq_r[blocking]
+                ratios = u[eq:][blocking] / ineq_r[blocking]
                 drop = int(blocking[np.argmin(ratios)])
                 partial = float(ratios.min())
             t = min(full, partial)
@@ -217,11 +215,94 @@ def _goldfarb_idnani(L, q, E, e, C, c, max_steps: int):
             u = u - t * r
             lam_j += t
             if full <= partial:
+                if not factor.append(w):
+                    return None
                 active.append(j)
                 u = np.concatenate([u, [lam_j]])
                 break
+            if not factor.remove(eq + drop):
+                return None
             del active[drop]
             u = np.delete(u, eq + drop)
+
+
+class ActiveFactor:
+    """J = L^-1 N' of the active rows N and the lower Cholesky factor F of S = J'J.
+
+    Rows join and leave one at a time: F gains a row when one joins (O(nk)
+    instead of a fresh factor's O(k^2 n + k^3) each step) and is refactored
+    or updated when one leaves.
+    """
+
+    def __init__(self, J: np.ndarray, rows: int):
+        n, k = J.shape
+        self.J = np.zeros((n, k + rows))
+        self.F = np.zeros((k + rows, k + rows))
+        self.k = 0
+        for column in J.T:
+            if not self.append(column):
+                raise ValueError("dependent equality rows")  # excluded by the caller
+
+    def project(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, J r) with r = S^-1 J'w."""
+        k = self.k
+        if k == 0:
+            return np.zeros(0), np.zeros_like(w)
+        J, F = self.J[:, :k], self.F[:k, :k]
+        r = lapack.dpotrs(F, J.T @ w, lower=1)[0]
+        return r, J @ r
+
+    def append(self, w: np.ndarray) -> bool:
+        """Add the column w; False when it depends on the others (to rounding)."""
+        k = self.k
+        f = _lower_solve(self.F[:k, :k], self.J[:, :k].T @ w) if k else np.zeros(0)
+        pivot = float(w @ w) - float(f @ f)
+        if not pivot > PIVOT_TOL * float(w @ w):
+            return False
+        self.J[:, k] = w
+        self.F[k, :k] = f
+        self.F[k, k] = np.sqrt(pivot)
+        self.k = k + 1
+        return True
+
+    def remove(self, i: int) -> bool:
+        """Drop column i: S loses a row and a column (False if S is then not definite).
+
+        Up to ``REFACTOR_MAX`` columns LAPACK refactors J'J (O(k^2 n) flops);
+        beyond, F loses row i and its trailing block takes a rank-one update
+        (O(k^2) flops, but k Python steps).
+        """
+        k = self.k - 1
+        J, F = self.J, self.F
+        J[:, i:k] = J[:, i + 1 : k + 1]
+        self.k = k
+        if k <= REFACTOR_MAX:
+            F[:] = 0.0
+            if k == 0:
+                return True
+            factor, info = lapack.dpotrf(J[:, :k].T @ J[:, :k], lower=1, clean=1)
+            F[:k, :k] = factor
+            return info == 0
+        tail = F[i + 1 : k + 1, i].copy()
+        F[i:k, :] = F[i + 1 : k + 1, :]
+        F[:, i:k] = F[:, i + 1 : k + 1]
+        F[k, :] = 0.0
+        F[:, k] = 0.0
+        return _rank_one_update(F[i:k, i:k], tail)
+
+
+def _rank_one_update(F: np.ndarray, v: np.ndarray) -> bool:
+    """Overwrite the lower triangular F (a view) with G, G G' = F F' + v v'."""
+    v = v.copy()
+    for j in range(v.size):
+        if not F[j, j] > 0.0:
+            return False
+        r = float(np.hypot(F[j, j], v[j]))
+        c, s = r / F[j, j], v[j] / F[j, j]
+        F[j, j] = r
+        F[j + 1 :, j] = (F[j + 1 :, j] + s * v[j + 1 :]) / c
+        v[j + 1 :] = c * v[j + 1 :] - s * F[j + 1 :, j]
+    return True
 
 
 def _constrained_minimiser(L, q, J_eq, e, E):

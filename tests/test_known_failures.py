@@ -98,3 +98,25 @@ def test_wide_curvature_failure_is_honest():
     if "daqp" in qpsolvers.available_solvers:
         peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
         assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable
+
+
+@pytest.mark.xfail(strict=True, reason="degenerate vertex: 7 active rows for n = 6")
+def test_degenerate_vertex_with_dependent_rows_solves():
+    # The stress profile of tests/test_dual_active_set.py (session 16): rows
+    # of rank 4 leave two degrees of freedom, and the optimum has three active
+    # inequalities beside them (multipliers up to 5e3, one row active to
+    # 1e-8). Clarabel, PIQP and DAQP solve it; partition ends `stalled`, at
+    # the session's start too: the dual active set sees row j dependent on
+    # the active ones with no multiplier to drop and leaves it to the slack
+    # path, whose dual iteration stalls.
+    from test_dual_active_set import dense_problem
+
+    sol = solve(dense_problem(22904, 6, 5, 6, dependent=True, bounds=True))
+    assert sol.found
+
+
+def test_degenerate_vertex_failure_is_honest():
+    from test_dual_active_set import dense_problem
+
+    sol = solve(dense_problem(22904, 6, 5, 6, dependent=True, bounds=True))
+    assert not sol.found and sol.extras["status"] in ("stalled", "max_iter")
