@@ -88,7 +88,6 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
         return None
     x, u, active, steps = found
     part = _partition(qp, n, m, active, kind, pinned)
-    s = np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0)
     # Multipliers of the lifted rows: equalities kept, then the active rows of G.
     y = np.zeros(qp.m)
     rows = keep < m
@@ -96,20 +95,24 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
     for j, multiplier in zip(active, u[keep.size :], strict=True):
         if kind[j] >= 0:
             y[m + kind[j]] = multiplier
-    lifted = np.concatenate([x, np.where(part.lower[n:], 0.0, s)])
-    # The direct solve first (it rounds best, 1.8e-14 against 9e-13 seen for
-    # the refinement from y), then the refinement from y, which also solves
-    # systems made singular by dependent rows.
-    best, residual = None, np.inf
+    # The iterate itself (x at its active bounds), then the polish: directly
+    # (it rounds best of the two, 1.8e-14 against 9e-13 seen for the
+    # refinement from y), then refined from y, which also solves systems made
+    # singular by dependent rows. With P's condition near 1e6 and rows scaled
+    # by 1e+-6 the iterate met 1e-14-1e-11 where both polishes missed 1e-12.
+    x = np.clip(np.where(part.lower[:n], lb, np.where(part.upper[:n], ub, x)), lb, ub)
+    s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0))
+    lifted = np.concatenate([x, s])
+    best, residual = (lifted, y), partition_residual(qp, lifted, y, part)
     for start in (None, y):
+        if residual <= EXACT:
+            break
         polished = polish(qp, lifted, part, start)
         if polished is not None:
             found = partition_residual(qp, *polished, part)
             if found < residual:
                 best, residual = polished, found
-        if residual <= EXACT:
-            break
-    if best is None or not residual <= tol:
+    if not residual <= tol:
         return None
     return Result("optimal", *best, steps, part, ["dual_active_set"], residual=residual)
 

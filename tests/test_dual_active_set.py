@@ -5,7 +5,7 @@ import pytest
 import qpsolvers
 from hypothesis import given
 from hypothesis import strategies as st
-from problems import qpsolvers_kkt_rel, solve
+from problems import kkt_rel, qpsolvers_kkt_rel, solve
 
 from qpsolvers_partition import _dual_active_set
 from qpsolvers_partition._validation import normalize
@@ -141,3 +141,36 @@ def test_many_active_rows_update_the_factor(seed, monkeypatch):
     if REFERENCE is not None:
         ref = qpsolvers.solve_problem(problem, solver=REFERENCE, primal_tol=1e-12, dual_tol=1e-12)
         assert np.abs(sol.x - ref.x).max() <= 1e-8 * max(1.0, np.abs(ref.x).max())
+
+
+def scaled_problem(seed: int) -> qpsolvers.Problem:
+    """P of condition up to 1e6, rows of G scaled by up to 1e+-6, infinite bounds (a sweep's)."""
+    rng = np.random.default_rng(seed + 7000)
+    n = int(rng.integers(2, 120))
+    p, m = int(rng.integers(1, 3 * n)), int(rng.integers(0, max(1, n // 3)))
+    B = rng.standard_normal((n, n))
+    P = B @ B.T / n + 10.0 ** rng.uniform(-6, 0) * np.eye(n)
+    G = rng.standard_normal((p, n)) * (rng.random((p, n)) < rng.uniform(0.1, 1))
+    if rng.random() < 0.3:
+        G *= 10.0 ** rng.uniform(-6, 6, (p, 1))
+    x = rng.standard_normal(n)
+    h = G @ x + rng.uniform(0, 1, p) * (rng.random(p) < 0.5)
+    if rng.random() < 0.3 and p >= 2:
+        G[1], h[1] = G[0], h[0] * (1 + 1e-12 * rng.random())
+    A = rng.standard_normal((m, n))
+    lb, ub = x - rng.uniform(0, 2, n), x + rng.uniform(0, 2, n)
+    r = rng.random(n)
+    lb[r < 0.2], ub[r > 0.8] = -np.inf, np.inf
+    q = rng.standard_normal(n) * 10.0 ** rng.uniform(-2, 3)
+    rows = dict(A=A, b=A @ x) if m else {}
+    return qpsolvers.Problem(P, q, G=G, h=h, lb=lb, ub=ub, **rows)
+
+
+@pytest.mark.parametrize("seed", [6, 60, 119, 192])
+def test_the_iterate_itself_is_an_answer_where_the_polish_rounds_worse(seed):
+    # Both polishes missed 1e-12 (1.4e-12 to 3.1e-12) where the iterate met
+    # 2e-14 to 7e-13, and the slack path then stalled (seed 119 after 20 s).
+    sol = solve(scaled_problem(seed))
+    assert sol.found and sol.extras["safeguards"] == ["dual_active_set"]
+    assert kkt_rel(sol) <= 1e-12
+    assert (sol.z >= 0.0).all()
