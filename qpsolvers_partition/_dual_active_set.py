@@ -53,8 +53,11 @@ PIVOT_TOL = 1e-14
 REFACTOR_MAX = 64
 # A polish's residual that no other polish is tried to improve on.
 EXACT = 1e-14
-# Steps allowed, per inequality row.
-STEPS_PER_ROW = 3
+# Steps allowed, per inequality row: 0.8-1.7 on random problems, 4.3 and
+# 4.8 on two of a sweep's with P's condition near 1e6 and rows scaled by
+# 1e+-6, where rounding makes the path long (cut at 3 they went to the slack
+# path, which stalled).
+STEPS_PER_ROW = 6
 
 
 def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
