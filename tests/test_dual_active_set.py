@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import qpsolvers
+import scipy.sparse as spa
 from hypothesis import given
 from hypothesis import strategies as st
 from problems import kkt_rel, qpsolvers_kkt_rel, solve
@@ -174,3 +175,48 @@ def test_the_iterate_itself_is_an_answer_where_the_polish_rounds_worse(seed):
     assert sol.found and sol.extras["safeguards"] == ["dual_active_set"]
     assert kkt_rel(sol) <= 1e-12
     assert (sol.z >= 0.0).all()
+
+
+def edge_problem(seed: int) -> qpsolvers.Problem:
+    """Pinned variables, one-sided and infinite bounds, rows with h = +inf, sparse G."""
+    rng = np.random.default_rng(seed)
+    n, p = int(rng.integers(2, 30)), int(rng.integers(1, 40))
+    m = int(rng.integers(0, n // 2 + 1))
+    B = rng.standard_normal((n, n))
+    P = B @ B.T / n + 0.1 * np.eye(n) if rng.random() < 0.7 else np.diag(rng.uniform(0.1, 10, n))
+    x = rng.uniform(-1, 1, n)
+    G = rng.standard_normal((p, n))
+    h = G @ x + rng.uniform(0, 1, p) * (rng.random(p) < 0.6)
+    h[rng.random(p) < 0.15] = np.inf
+    A = rng.standard_normal((m, n))
+    lb, ub = x - rng.uniform(0, 1, n), x + rng.uniform(0, 1, n)
+    r = rng.random(n)
+    lb[r < 0.2], ub[(r >= 0.2) & (r < 0.4)] = -np.inf, np.inf
+    pinned = rng.random(n) < 0.15
+    lb[pinned] = ub[pinned] = x[pinned]
+    if rng.random() < 0.3:
+        G, A = spa.csc_matrix(G), spa.csc_matrix(A)
+    rows = dict(A=A, b=A @ x) if m else {}
+    return qpsolvers.Problem(P, 5 * rng.standard_normal(n), G=G, h=h, lb=lb, ub=ub, **rows)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_edge_cases_keep_qpsolvers_conventions(seed):
+    problem = edge_problem(seed)
+    sol = solve(problem)
+    assert sol.found, sol.extras
+    assert kkt_rel(sol) <= 1e-9
+    assert (sol.z >= 0.0).all() and (sol.z[~np.isfinite(problem.h)] == 0.0).all()
+    zb, x, top = sol.z_box, sol.x, max(1.0, float(np.abs(sol.z_box).max()))
+    at_lb = np.abs(x - problem.lb) <= 1e-9 * (1.0 + np.abs(problem.lb))
+    at_ub = np.abs(x - problem.ub) <= 1e-9 * (1.0 + np.abs(problem.ub))
+    assert ((zb >= -1e-12 * top) | at_lb).all() and ((zb <= 1e-12 * top) | at_ub).all()
+    if REFERENCE is not None and not spa.issparse(problem.G):
+        ref = qpsolvers.solve_problem(problem, solver=REFERENCE, primal_tol=1e-12, dual_tol=1e-12)
+        if ref.found:
+            assert np.abs(sol.x - ref.x).max() <= 1e-8 * max(1.0, np.abs(ref.x).max())
+
+
+def test_edge_cases_mostly_take_the_fast_path():
+    paths = [solve(edge_problem(seed)).extras["safeguards"] for seed in range(40)]
+    assert sum(s == ["dual_active_set"] for s in paths) >= 30
