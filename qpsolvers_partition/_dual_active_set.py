@@ -13,11 +13,12 @@ inequalities nonnegative, dropping a row whose multiplier reaches zero first.
 Each step raises the dual objective, so no active set repeats and the method
 ends (Goldfarb and Idnani, Math. Programming 27, 1983).
 
-The answer is not its iterate: the active set becomes a partition of the
-lifted problem, which the polish solves exactly (``_polish``), and it is
-accepted only if its relative residuals meet ``tol``. Anything else (P not
-definite, rows dependent, an infeasible-looking step, the step limit, a
-polish that misses) returns None and the usual path runs, with its
+The answer is checked, not trusted: the active set becomes a partition of
+the lifted problem, whose candidates (the iterate itself, then the exact
+solves of ``_polish`` on it) are accepted only if their relative residuals
+meet ``tol`` (``_residuals.partition_residual``, as on every path). Anything
+else (P not definite, rows dependent, an infeasible-looking step, the step
+limit, candidates that miss) returns None and the usual path runs, with its
 certificates.
 """
 
@@ -91,33 +92,45 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
         return None
     x, u, active, steps = found
     part = _partition(qp, n, m, active, kind, pinned)
-    # Multipliers of the lifted rows: equalities kept, then the active rows of G.
-    y = np.zeros(qp.m)
-    rows = keep < m
-    y[keep[rows]] = u[: keep.size][rows]
+    y = _lifted_multipliers(qp.m, m, keep, u, active, kind)
+    x = np.clip(np.where(part.lower[:n], lb, np.where(part.upper[:n], ub, x)), lb, ub)
+    s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0))
+    best, residual = _best_answer(qp, part, np.concatenate([x, s]), y)
+    if not residual <= tol:
+        return None
+    return Result("optimal", *best, steps, part, ["dual_active_set"], residual=residual)
+
+
+def _lifted_multipliers(rows: int, m: int, keep, u, active: list, kind) -> np.ndarray:
+    """y of the lifted rows: the kept equalities' multipliers, then the active rows of G's."""
+    y = np.zeros(rows)
+    equalities = keep < m  # the others are pinned variables: their z_box follows
+    y[keep[equalities]] = u[: keep.size][equalities]
     for j, multiplier in zip(active, u[keep.size :], strict=True):
         if kind[j] >= 0:
             y[m + kind[j]] = multiplier
-    # The iterate itself (x at its active bounds), then the polish: directly
-    # (it rounds best of the two, 1.8e-14 against 9e-13 seen for the
-    # refinement from y), then refined from y, which also solves systems made
-    # singular by dependent rows. With P's condition near 1e6 and rows scaled
-    # by 1e+-6 the iterate met 1e-14-1e-11 where both polishes missed 1e-12.
-    x = np.clip(np.where(part.lower[:n], lb, np.where(part.upper[:n], ub, x)), lb, ub)
-    s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0))
-    lifted = np.concatenate([x, s])
-    best, residual = (lifted, y), partition_residual(qp, lifted, y, part)
+    return y
+
+
+def _best_answer(qp: BoxQP, part: Partition, x: np.ndarray, y: np.ndarray) -> tuple:
+    """((x, y), residual): the iterate, else the better polish, on the lifted partition.
+
+    The polish directly first (it rounds best of the two, 1.8e-14 against
+    9e-13 seen for the refinement from y), then refined from y, which also
+    solves systems made singular by dependent rows. With P's condition near
+    1e6 and rows scaled by 1e+-6 the iterate itself met 1e-14 to 1e-11
+    where both polishes missed 1e-12.
+    """
+    best, residual = (x, y), partition_residual(qp, x, y, part)
     for start in (None, y):
         if residual <= EXACT:
             break
-        polished = polish(qp, lifted, part, start)
+        polished = polish(qp, x, part, start)
         if polished is not None:
             found = partition_residual(qp, *polished, part)
             if found < residual:
                 best, residual = polished, found
-    if not residual <= tol:
-        return None
-    return Result("optimal", *best, steps, part, ["dual_active_set"], residual=residual)
+    return best, residual
 
 
 def _independent_rows(E: np.ndarray) -> np.ndarray:
