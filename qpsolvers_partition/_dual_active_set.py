@@ -141,6 +141,14 @@ def _independent_rows(E: np.ndarray) -> np.ndarray:
     """
     if E.shape[0] == 0:
         return np.zeros(0, dtype=int)
+    # Well-conditioned rows (pivots of E E' above 1e-12 of its largest
+    # diagonal entry: cond(E) below about 1e6; exactly dependent rows leave a
+    # pivot at rounding, 1e-16) need no QR: 80 of the README example's 430 us
+    # went to it.
+    gram = E @ E.T
+    factor, info = lapack.dpotrf(gram, lower=1, clean=0)
+    if info == 0 and factor.diagonal().min() ** 2 > 1e-12 * gram.diagonal().max():
+        return np.arange(E.shape[0])
     _, R, order = scipy.linalg.qr(E.T, mode="economic", pivoting=True)
     diagonal = np.abs(np.diag(R))
     rank = int(np.count_nonzero(diagonal > RANK_TOL * diagonal.max(initial=0.0)))
