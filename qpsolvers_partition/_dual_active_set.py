@@ -192,17 +192,18 @@ def _goldfarb_idnani(L, q, E, e, C, c, max_steps: int):
 
     ``u`` holds the multipliers of E's rows, then those of the active rows.
 
-    None when the equality rows are dependent, the problem looks infeasible
+    None when the equality rows look dependent, the problem looks infeasible
     or ``max_steps`` pass: the caller's other paths decide those.
     """
     eq = E.shape[0]
+    factor = ActiveFactor(E.shape[1], eq + C.shape[0])
+    # Equality rows that look dependent once scaled by P: the usual path.
+    J_eq = _lower_solve(L, E.T) if eq else np.zeros((E.shape[1], 0))
+    if not all(factor.append(column) for column in J_eq.T):
+        return None
+    x, u = _constrained_minimiser(L, q, factor, e, E)
     # W holds L^-1 C' for every inequality row: the columns of J that rows
     # bring when they become active.
-    J_eq = _lower_solve(L, E.T) if E.shape[0] else np.zeros((E.shape[1], 0))
-    x, u = _constrained_minimiser(L, q, J_eq, e, E)
-    if x is None:
-        return None
-    factor = ActiveFactor(J_eq, C.shape[0])
     active: list = []
     row_size = np.abs(C) @ np.ones(C.shape[1])
     W = _lower_solve(L, C.T) if C.shape[0] else np.zeros((C.shape[1], 0))
@@ -261,22 +262,21 @@ class ActiveFactor:
     or updated when one leaves.
     """
 
-    def __init__(self, J: np.ndarray, rows: int):
-        n, k = J.shape
-        self.J = np.zeros((n, k + rows))
-        self.F = np.zeros((k + rows, k + rows))
+    def __init__(self, n: int, rows: int):
+        """Room for ``rows`` columns of length n; no column yet."""
+        self.J = np.zeros((n, rows))
+        self.F = np.zeros((rows, rows))
         self.k = 0
-        for column in J.T:
-            if not self.append(column):
-                raise ValueError("dependent equality rows")  # excluded by the caller
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """S^-1 rhs."""
+        k = self.k
+        return lapack.dpotrs(self.F[:k, :k], rhs, lower=1)[0] if k else np.zeros(0)
 
     def project(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J r) with r = S^-1 J'w."""
-        k = self.k
-        if k == 0:
-            return np.zeros(0), np.zeros_like(w)
-        J, F = self.J[:, :k], self.F[:k, :k]
-        r = lapack.dpotrs(F, J.T @ w, lower=1)[0]
+        J = self.J[:, : self.k]
+        r = self.solve(J.T @ w)
         return r, J @ r
 
     def append(self, w: np.ndarray) -> bool:
@@ -332,18 +332,17 @@ def _rank_one_update(F: np.ndarray, v: np.ndarray) -> bool:
     return True
 
 
-def _constrained_minimiser(L, q, J_eq, e, E):
-    """x minimising 1/2 x'LL'x + q'x with E x = e, and its multipliers u; or (None, None)."""
+def _constrained_minimiser(L, q, factor: ActiveFactor, e, E):
+    """x minimising 1/2 x'LL'x + q'x with E x = e, and its multipliers u.
+
+    ``factor`` holds E's rows (J = L^-1 E'): P x + q + E'u = 0 and E x = e
+    give S u = E x_0 - e with x_0 = -P^-1 q, the free minimiser.
+    """
     x = -_upper_solve(L, _lower_solve(L, q))
     if E.shape[0] == 0:
         return x, np.zeros(0)
-    S = J_eq.T @ J_eq
-    factor, info = lapack.dpotrf(S, lower=1, clean=1)
-    if info != 0:
-        return None, None
-    # P x + q + E'u = 0, E x = e: S u = -(e - E x_0) with x_0 the free minimiser.
-    u = lapack.dpotrs(factor, -(e - E @ x), lower=1)[0]
-    return x - _upper_solve(L, J_eq @ u), u
+    u = factor.solve(E @ x - e)
+    return x - _upper_solve(L, factor.J[:, : factor.k] @ u), u
 
 
 def _lower_solve(L, B):
