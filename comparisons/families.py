@@ -26,6 +26,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as spa
 
+from .fuzz import feasible, objective
 from .solvers import HIGH, settings_for
 
 PEERS = ("clarabel", "piqp")
@@ -179,26 +180,6 @@ FAMILIES = {
         many_sparse_rows,
     )
 }
-
-
-def objective(problem: qpsolvers.Problem, x: np.ndarray) -> float:
-    return float(0.5 * x @ (problem.P @ x) + problem.q @ x)
-
-
-def feasible(problem: qpsolvers.Problem, x: np.ndarray, tol: float = 1e-9) -> bool:
-    """Rows, inequalities and box met to ``tol`` of their own terms."""
-    p = problem
-    for M, v, equal in ((p.A, p.b, True), (p.G, p.h, False)):
-        if M is None:
-            continue
-        r = M @ x - v
-        size = abs(M) @ np.abs(x) + np.abs(v) + 1e-300
-        if ((np.abs(r) if equal else np.maximum(r, 0.0)) > tol * size).any():
-            return False
-    slack = tol * (1.0 + np.abs(x))
-    low = p.lb if p.lb is not None else -np.inf
-    high = p.ub if p.ub is not None else np.inf
-    return bool(((x >= low - slack) & (x <= high + slack)).all())
 
 
 def timed(problem: qpsolvers.Problem, solver: str):

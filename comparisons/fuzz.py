@@ -107,8 +107,8 @@ def _finite_rows(pr: qpsolvers.Problem) -> qpsolvers.Problem:
 
 def feasible(pr: qpsolvers.Problem, x: np.ndarray) -> bool:
     """x meets the rows to 1e-9 of their terms, and the box and inequalities to 1e-9."""
-    ok = bool((x >= pr.lb - 1e-9 * (1 + np.abs(pr.lb))).all())
-    ok &= bool((x <= pr.ub + 1e-9 * (1 + np.abs(pr.ub))).all())
+    ok = pr.lb is None or bool((x >= pr.lb - 1e-9 * (1 + np.abs(pr.lb))).all())
+    ok &= pr.ub is None or bool((x <= pr.ub + 1e-9 * (1 + np.abs(pr.ub))).all())
     for M, v, equal in ((pr.A, pr.b, True), (pr.G, pr.h, False)):
         if M is None:
             continue
