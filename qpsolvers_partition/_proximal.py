@@ -274,13 +274,20 @@ def _small_lift(qp: BoxQP) -> bool:
     if room < 1:
         return False
     P = qp.P
-    if spa.issparse(P):
-        return int(np.count_nonzero(np.diff(spa.csr_matrix(P).indptr))) <= room
-    if int(np.count_nonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0)) <= room:
+    if _curved(P).size <= room:
         return True
+    if spa.issparse(P):
+        return False
     top = float(P.diagonal().max(initial=0.0))
     rank = lapack.dpstrf(P, tol=SINGULAR_TOL * top, lower=1)[2] if top > 0.0 else 0
     return rank <= room
+
+
+def _curved(P) -> np.ndarray:
+    """The curved variables: rows of P (dense or sparse) that are not zero."""
+    if spa.issparse(P):
+        return np.flatnonzero(abs(P).max(axis=1).toarray().ravel() > 0.0)
+    return np.flatnonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0)
 
 
 def _little_slack(qp: BoxQP) -> bool:
@@ -450,11 +457,10 @@ def _factor(P) -> tuple[np.ndarray, np.ndarray, float]:
     through the rows L' x - w = 0. A variable without curvature of its own
     makes the subproblems' dual far more piecewise (x = anchor - c / rho).
     """
+    curved = _curved(P)
     if spa.issparse(P):
-        curved = np.flatnonzero(abs(P).max(axis=1).toarray().ravel() > 0.0)
         block = P.tocsr()[curved][:, curved].toarray()
     else:
-        curved = np.flatnonzero(np.abs(P).max(axis=1) > 0.0)
         block = P[np.ix_(curved, curved)]
     lam, V = np.linalg.eigh(block)
     top = float(lam.max(initial=0.0))
