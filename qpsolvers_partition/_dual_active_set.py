@@ -91,7 +91,7 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
     if found is None:
         return None
     x, u, active, steps = found
-    part = _partition(qp, n, m, active, kind, pinned)
+    part = _partition(qp, n, active, kind, pinned)
     y = _lifted_multipliers(qp.m, m, keep, u, active, kind)
     x = np.clip(np.where(part.lower[:n], lb, np.where(part.upper[:n], ub, x)), lb, ub)
     s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0))
@@ -171,7 +171,7 @@ def _inequality_rows(G, h, lb, ub, pinned):
     return C, c, kind
 
 
-def _partition(qp: BoxQP, n: int, m: int, active: list, kind: np.ndarray, pinned) -> Partition:
+def _partition(qp: BoxQP, n: int, active: list, kind: np.ndarray, pinned) -> Partition:
     """The lifted problem's partition: active bounds of x, and slacks of active rows at 0."""
     lower = np.zeros(qp.n, dtype=bool)
     upper = np.zeros(qp.n, dtype=bool)
