@@ -268,9 +268,19 @@ def certificate_margin(A, absA, b: np.ndarray, lb: np.ndarray, ub: np.ndarray, w
 
 
 def _line_search(
-    dual: DualProblem, it: _Iterate, d: np.ndarray, safeguards: list, prox: Proximal | None
+    dual: DualProblem,
+    it: _Iterate,
+    d: np.ndarray,
+    safeguards: list,
+    prox: Proximal | None,
+    exact: bool = True,
 ):
-    """Step length along d; returns (iterate, certificate or None)."""
+    """Step length along d; returns (iterate, certificate or None).
+
+    With ``exact``, a unit step that is refused goes to the maximiser along d
+    where P is diagonal (:func:`maximiser_on_line`); otherwise, and for other
+    curvatures, geometric bracketing and Illinois on the slope.
+    """
     s0 = float(d @ it.ascent)
     trial = dual.evaluate(it.y + d, it.point.partition, prox)
     s1 = float(d @ trial.ascent)
@@ -280,6 +290,9 @@ def _line_search(
         # Nearly linear: either unbounded along d, or the maximiser is farther.
         if prox is None and dual.certificate_margin(d) > CERTIFICATE_MARGIN:
             return trial, d
+        found = _exact_step(dual, it, d, prox, "extended_step", safeguards) if exact else None
+        if found is not None:
+            return found, None
         lo_t, lo, t = 1.0, trial, 1.0
         for _ in range(MAX_EXTENSIONS):
             t *= EXTENSION
@@ -295,6 +308,9 @@ def _line_search(
         return lo, None
     if _sufficient_increase(it, trial, s0, s1):
         return trial, None
+    found = _exact_step(dual, it, d, prox, "line_search", safeguards) if exact else None
+    if found is not None:
+        return found, None
     # A step along a nearly linear piece has no natural length and can overshoot
     # by orders of magnitude: bracket the maximiser geometrically, then interpolate.
     hi_t, hi = 1.0, trial
@@ -309,6 +325,73 @@ def _line_search(
             return _bracketed(dual, it, d, (t, near), (hi_t, hi), s0, safeguards, prox), None
         hi_t, hi = t, near
     return _bracketed(dual, it, d, (0.0, it), (hi_t, hi), s0, safeguards, prox), None
+
+
+def _exact_step(dual, it: _Iterate, d: np.ndarray, prox, name: str, safeguards):
+    """The maximiser of the (proximal) dual along d for a diagonal P, evaluated; or None.
+
+    None for other curvatures, when d is a direction of unbounded increase,
+    or when rounding leaves the point below the start's objective.
+    """
+    if not isinstance(dual.curv, DiagonalCurvature):
+        return None
+    c = dual.qp.q + dual.A.T @ it.y
+    w = dual.A.T @ d
+    mu, r = (0.0, 0.0) if prox is None else (prox.mu, float(d @ (it.y - prox.anchor)))
+    curv = dual.curv
+    t = maximiser_on_line(c, w, curv.p, curv.lb, curv.ub, float(d @ dual.b), mu, r, float(d @ d))
+    if t is None or not t > 0.0:
+        return None
+    trial = dual.evaluate(it.y + t * d, it.point.partition, prox)
+    if not trial.objective >= it.objective:
+        return None
+    safeguards.append(name)
+    return trial
+
+
+def maximiser_on_line(c, w, p, lb, ub, db: float, mu: float, r: float, dd: float):
+    """argmax over t >= 0 of d(y + t s) - mu/2 |y + t s - anchor|^2 for P = diag(p), or None.
+
+    With c = q + A'y, w = A's, db = s'b, r = s'(y - anchor) and dd = s's,
+    the slope is w'x(t) - db - mu (r + t dd) with x(t) = clip(-(c + t w) / p):
+    piecewise linear and nonincreasing, each x_j free between the two times
+    it meets its bounds. The slope's zero from its values at the sorted
+    breakpoints; None when it stays positive (unbounded along s).
+    """
+    moving = w != 0.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        at_lb = -(c + lb * p) / w
+        at_ub = -(c + ub * p) / w
+    start, end = np.minimum(at_lb, at_ub), np.maximum(at_lb, at_ub)
+    # Pinned variables and infinite bounds give NaN or infinite times: no event.
+    kink = np.where(moving, w * w / p, 0.0)
+    x0 = np.clip(-c / p, lb, ub)
+    slope = float(w @ x0) - db - mu * r
+    if not slope > 0.0:
+        return None
+    free0 = moving & (start <= 0.0) & (end > 0.0)
+    rate = -float(kink[free0].sum()) - mu * dd
+    times = np.concatenate([start[moving], end[moving]])
+    changes = np.concatenate([-kink[moving], kink[moving]])
+    ahead = np.isfinite(times) & (times > 0.0)
+    times, changes = times[ahead], changes[ahead]
+    order = np.argsort(times, kind="stable")
+    times, changes = times[order], changes[order]
+    rates = rate + np.concatenate([[0.0], np.cumsum(changes)])
+    knots = np.concatenate([[0.0], times])
+    values = slope + np.concatenate([[0.0], np.cumsum(rates[:-1] * np.diff(knots))])
+    down = np.flatnonzero(values <= 0.0)
+    k = (down[0] if down.size else knots.size) - 1
+    # On the piece found, the slope and its rate afresh: the sums above
+    # carry the rounding of every earlier piece (1e-10 of t where mu is tiny).
+    left = float(knots[k])
+    right = float(knots[k + 1]) if k + 1 < knots.size else np.inf
+    inside = left + 1.0 if right == np.inf else 0.5 * (left + right)
+    rate = -float(kink[moving & (start < inside) & (end > inside)].sum()) - mu * dd
+    if not rate < 0.0:
+        return None
+    at_left = float(w @ np.clip(-(c + left * w) / p, lb, ub)) - db - mu * (r + left * dd)
+    return min(max(left - at_left / rate, left), right)
 
 
 def _sufficient_increase(it: _Iterate, trial: _Iterate, s0: float, s1: float) -> bool:
@@ -362,6 +445,7 @@ def solve_dual(
     seed: Partition | None = None,
     rank_exit: bool = False,
     cross_over: bool = False,
+    exact_steps: bool = True,
 ) -> Result:
     """Run the globalised partitioning iteration on a validated QP.
 
@@ -381,11 +465,13 @@ def solve_dual(
     proximal subproblems a stall only means a retreat: the first is final
     (going on there took a failing semidefinite problem from 353 dual steps
     to 5,932, 0.5 -> 8-11 s).
+
+    ``exact_steps`` is the line search's ``exact`` (see :func:`_line_search`).
     """
     lean = None
     if _newton.compiled(qp) and not settings.verbose:
         lean = _newton.compiled_steps(
-            qp, settings.tol, settings.eps_abs, seed, settings.max_iter + 1
+            qp, settings.tol, settings.eps_abs, seed, settings.max_iter + 1, exact_steps
         )
         if isinstance(lean, _newton.Converged):
             return _lean_result(qp, lean)
@@ -538,7 +624,7 @@ def solve_dual(
         if not float(d @ it.ascent) > 0.0:
             break
         start = it
-        it, cert = _line_search(dual, it, d, safeguards, prox)
+        it, cert = _line_search(dual, it, d, safeguards, prox, exact_steps)
         if cert is not None:
             return _result("primal_infeasible", dual, it, k + 1, safeguards, certificate=cert)
         on_one_piece = (

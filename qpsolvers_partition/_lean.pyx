@@ -22,6 +22,7 @@ of the same memory in LAPACK's column-major view.
 from libc.float cimport DBL_EPSILON
 from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
+from libc.stdlib cimport qsort
 from libc.string cimport memcpy
 from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsv
 from scipy.linalg.cython_lapack cimport dpotf2, dpotrf
@@ -480,6 +481,117 @@ cdef bint _illinois(const double[::1] c0, const double[::1] w, const double[::1]
     return False
 
 
+cdef struct Event:
+    double t
+    double change
+
+
+cdef int _by_time(const void* a, const void* b) noexcept nogil:
+    cdef double ta = (<const Event*>a).t, tb = (<const Event*>b).t
+    return (ta > tb) - (ta < tb)
+
+
+cdef double _slope_at(const double[::1] c0, const double[::1] w, const double[::1] inv_p,
+                      const double[::1] lb, const double[::1] ub, double t) noexcept nogil:
+    """w'x(t), x(t) = clip(-(c0 + t w) / p)."""
+    cdef Py_ssize_t j
+    cdef double s = 0.0, xj
+    for j in range(c0.shape[0]):
+        xj = -(c0[j] + t * w[j]) * inv_p[j]
+        if xj < lb[j]:
+            xj = lb[j]
+        if xj > ub[j]:
+            xj = ub[j]
+        s += w[j] * xj
+    return s
+
+
+cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const double[::1] p,
+                               const double[::1] inv_p, const double[::1] lb,
+                               const double[::1] ub, double db, double mu, double r, double dd,
+                               double lo, double hi, Event* events) noexcept nogil:
+    """``_active_set.maximiser_on_line`` inside a bracket: the t where the slope vanishes, or -1.
+
+    The slope is positive at ``lo`` and not at ``hi``; only the breakpoints
+    between are sorted (a few, against 2n over the whole line). ``events``
+    holds 2n. -1 when rounding contradicts the bracket.
+    """
+    cdef Py_ssize_t n = c0.shape[0], j, e, count = 0
+    cdef double a, z, start, end, rate, left, right, inside, value, nxt, t
+    for j in range(n):
+        if w[j] == 0.0:
+            continue
+        a = -(c0[j] + lb[j] * p[j]) / w[j]
+        z = -(c0[j] + ub[j] * p[j]) / w[j]
+        start = _smaller(a, z)
+        end = _larger(a, z)
+        # Pinned variables and infinite bounds give NaN or infinite times: no event.
+        if lo < start < hi:
+            events[count].t = start
+            events[count].change = -w[j] * w[j] * inv_p[j]
+            count += 1
+        if lo < end < hi:
+            events[count].t = end
+            events[count].change = w[j] * w[j] * inv_p[j]
+            count += 1
+    qsort(events, count, sizeof(Event), _by_time)
+    left = lo
+    right = hi
+    value = _slope_at(c0, w, inv_p, lb, ub, lo) - db - mu * (r + lo * dd)
+    rate = _rate_at(c0, w, p, inv_p, lb, ub, 0.5 * (lo + (events[0].t if count else hi)), mu, dd)
+    for e in range(count):
+        nxt = value + rate * (events[e].t - left)
+        if nxt <= 0.0:
+            right = events[e].t
+            break
+        value = nxt
+        rate += events[e].change
+        left = events[e].t
+    # On the piece found, the slope and its rate afresh: the sums above
+    # carry the rounding of every earlier piece.
+    rate = _rate_at(c0, w, p, inv_p, lb, ub, 0.5 * (left + right), mu, dd)
+    if not rate < 0.0:
+        return -1.0
+    value = _slope_at(c0, w, inv_p, lb, ub, left) - db - mu * (r + left * dd)
+    t = left - value / rate
+    return _smaller(_larger(t, left), right)
+
+
+cdef double _rate_at(const double[::1] c0, const double[::1] w, const double[::1] p,
+                     const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
+                     double t, double mu, double dd) noexcept nogil:
+    """The slope's derivative at t: minus w_j^2 / p_j over the variables free there, minus mu s's."""
+    cdef Py_ssize_t j
+    cdef double rate = -mu * dd, a, z
+    for j in range(c0.shape[0]):
+        if w[j] == 0.0:
+            continue
+        a = -(c0[j] + lb[j] * p[j]) / w[j]
+        z = -(c0[j] + ub[j] * p[j]) / w[j]
+        if _smaller(a, z) < t < _larger(a, z):
+            rate -= w[j] * w[j] * inv_p[j]
+    return rate
+
+
+cdef double _exact_t(const double[::1] c0, const double[::1] w, const double[::1] p,
+                     const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
+                     const double[::1] b, const double[::1] y, const double[::1] step,
+                     double db, double[::1] y_new, const double[::1] anchor, double mu,
+                     double obj0, double lo, double hi, Event* events) noexcept nogil:
+    """The maximiser along the step in [lo, hi] if its value is at least obj0 (that at t = 0), else -1."""
+    cdef Py_ssize_t i
+    cdef double r = 0.0, t, v, sc
+    if mu > 0.0:
+        for i in range(y.shape[0]):
+            r += step[i] * (y[i] - anchor[i])
+    t = _maximiser_on_line(c0, w, p, inv_p, lb, ub, db, mu, r, _dot(step, step), lo, hi, events)
+    if not t > 0.0:
+        return -1.0
+    v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db, y_new,
+                       &sc) - _penalty(y_new, anchor, mu)
+    return t if v >= obj0 else -1.0
+
+
 cdef double _penalty_slope(const double[::1] step, const double[::1] y_new,
                            const double[::1] anchor, double mu) noexcept nogil:
     """mu step'(y_new - anchor): the proximal term's share of the slope."""
@@ -610,6 +722,7 @@ def newton_loop(
     double prox_retry,
     double certificate_margin,
     double deadline,
+    bint exact=True,
 ):
     """Globalised Newton steps on the dual; see ``_newton`` and ``_active_set``.
 
@@ -653,7 +766,7 @@ def newton_loop(
     cdef double mass = 0.0
     cdef bint rebuild
     cdef int stop = 0
-    cdef double t, ta, tb, sa, sb, sc, v
+    cdef double t, ta, tb, sa, sb, sc, v, te
     cdef double eps = DBL_EPSILON
     cdef bint ok, converged = False, searched = False, singular = False, unit, prox = False
     cdef bint extended = False, bracketed
@@ -668,7 +781,7 @@ def newton_loop(
     cdef int retries = 0
     # One allocation for every work vector: at muscle sizes each numpy
     # allocation and memoryview costs as much as a step's arithmetic.
-    work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m + 2 * n)
+    work_arr = np.empty(5 * n + (8 + 2 * CHUNK) * m + 2 * m * m + 6 * n)
     flags_arr = np.empty(3 * n, dtype=np.uint8)
     cdef double[::1] work = work_arr
     cdef unsigned char[::1] flags = flags_arr
@@ -688,6 +801,8 @@ def newton_loop(
     # points cost O(n) each, not two products with A.
     cdef double[::1] c0 = work[o + 2 * m * m:o + 2 * m * m + n]
     cdef double[::1] w = work[o + 2 * m * m + n:o + 2 * m * m + 2 * n]
+    # The breakpoints of the exact line search (two doubles an event).
+    cdef Event* events = <Event*> &work[o + 2 * m * m + 2 * n]
     cdef double db, obj0
     cdef unsigned char[::1] free = flags[0:n], new_free = flags[n:2 * n], none = flags[2 * n:3 * n]
     with nogil:
@@ -773,9 +888,19 @@ def newton_loop(
                                 ok = extended = True
                             else:
                                 searched = True
-                                ok = _illinois(c0, w, p, inv_p, lb, ub, b, y, step, db, y_new,
-                                               anchor, mu, ta, sa, t, sc, s0, obj0, ta, va,
-                                               max_evals, &t)
+                                # The maximiser in [ta, t] from its breakpoints;
+                                # failing that (rounding), Illinois.
+                                te = -1.0
+                                if exact:
+                                    te = _exact_t(c0, w, p, inv_p, lb, ub, b, y, step, db,
+                                                  y_new, anchor, mu, obj0, ta, t, events)
+                                ok = te > 0.0
+                                if ok:
+                                    t = te
+                                else:
+                                    ok = _illinois(c0, w, p, inv_p, lb, ub, b, y, step, db,
+                                                   y_new, anchor, mu, ta, sa, t, sc, s0, obj0,
+                                                   ta, va, max_evals, &t)
                             break
                         ta, sa, va = t, sc, v
                     if not bracketed:
@@ -787,8 +912,9 @@ def newton_loop(
                     change = 0.5 * (s0 + s1)
                 ok = change >= armijo * s0
                 if not ok:
-                    # Bracket the maximiser along the step geometrically, then
-                    # Illinois on the slope, as _active_set._line_search does.
+                    # The maximiser on [0, 1] from its breakpoints, as
+                    # _active_set._line_search finds it; failing that
+                    # (rounding), geometric bracketing, then Illinois.
                     searched = True
                     unit = False
                     db = _line(As, step, b, w)
@@ -798,8 +924,14 @@ def newton_loop(
                                           y_new, &sc) - _penalty(y_new, anchor, mu)
                     tb, sb = 1.0, s1
                     ta, sa = 0.0, s0
-                    t = 1.0
-                    for e in range(max_brackets):
+                    t = -1.0
+                    if exact:
+                        t = _exact_t(c0, w, p, inv_p, lb, ub, b, y, step, db, y_new, anchor,
+                                     mu, obj0, 0.0, 1.0, events)
+                    ok = t > 0.0
+                    if not ok:
+                        t = 1.0
+                    for e in range(0 if ok else max_brackets):
                         t = tb / extension
                         v = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, t, db, y_new,
                                            &sc) - _penalty(y_new, anchor, mu)

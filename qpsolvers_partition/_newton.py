@@ -119,10 +119,12 @@ def compiled(qp) -> bool:
     return _lean is not None and lean_applies(qp)
 
 
-def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
+def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: bool = True):
     """Lean Newton steps by the compiled kernel, from the seeded partition at y = 0.
 
     ``seed`` is a ``_box.Partition`` or None (cold: every variable free).
+    With ``exact`` a refused unit step goes to the maximiser along the step
+    (``_active_set.maximiser_on_line``), else to Illinois' root of the slope.
     Returns :class:`Converged` or :class:`Handoff`.
     """
     As, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
@@ -172,6 +174,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int):
         PROX_RETRY,
         CERTIFICATE_MARGIN,
         _deadline.current(),
+        exact,
     )
     safeguards = (
         ["extended_step"] * extended + ["line_search"] * searched + ["singular_schur"] * singular

@@ -54,37 +54,57 @@ def primal_repair(
     dense = isinstance(qp.A, np.ndarray) and qp.A.size <= PRIMAL_MAX_ENTRIES
     if qp.diag is None or not dense or not 0 < qp.m <= PRIMAL_MAX_ROWS:
         return None
-    start = feasible_point(qp, x, part)
-    if start is None:
-        return None
-    return primal_active_set(qp, *start, y, tol)
+    movable = qp.lb < qp.ub
+    # The free variables first: BVLS leaves most variables it may move a
+    # rounding off their bounds, each of which a primal step then fixes
+    # again (a full-body problem 1e-8 inside capacity: 178 of its 345 fixed
+    # variables, 179 steps of 1 ms). From near the partition the steps can
+    # cycle at a degenerate vertex; then from all variables moved at once.
+    tried = []
+    for movers in ((movable & part.free, movable), (movable,)):
+        start = feasible_point(qp, x, part, movers)
+        if start is None or any(np.array_equal(start[0], t) for t in tried):
+            continue
+        tried.append(start[0])
+        repaired = primal_active_set(qp, *start, y, tol)
+        if repaired is not None:
+            return repaired
+    return None
 
 
-def feasible_point(qp: BoxQP, x: np.ndarray, part: Partition) -> tuple | None:
+def feasible_point(qp: BoxQP, x: np.ndarray, part: Partition, movers=None) -> tuple | None:
     """A point of the box with A x = b near x, and its partition, or None.
 
     x with its fixed variables at their bounds, moved by bounded least
-    squares (BVLS) to meet the rows; None when the rows are not met to
-    ``ROWS_MET`` (no feasible point found).
+    squares (BVLS) to meet the rows: the variables of each mask of
+    ``movers`` in turn until they are met (default: all with lb < ub); None
+    when the rows are not met to ``ROWS_MET`` (no feasible point found).
     """
     x = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, np.clip(x, qp.lb, qp.ub)))
+    for moving in (qp.lb < qp.ub,) if movers is None else movers:
+        if rows_met(qp, x, ROWS_MET):
+            break
+        x = _rows_met_by(qp, x, np.flatnonzero(moving))
     if not rows_met(qp, x, ROWS_MET):
-        movable = np.flatnonzero(qp.lb < qp.ub)
-        if movable.size == 0:
-            return None
-        step = lsq_linear(
-            qp.A[:, movable],
-            qp.b - qp.A @ x,
-            bounds=(qp.lb[movable] - x[movable], qp.ub[movable] - x[movable]),
-            method="bvls",
-            tol=1e-14,
-        )
-        x = x.copy()
-        x[movable] = np.clip(x[movable] + step.x, qp.lb[movable], qp.ub[movable])
-        if not rows_met(qp, x, ROWS_MET):
-            return None
+        return None
     lower = x <= qp.lb
     return x, Partition(lower, (x >= qp.ub) & ~lower)
+
+
+def _rows_met_by(qp: BoxQP, x: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """x with its variables ``moving`` changed by BVLS towards A x = b, within the box."""
+    if moving.size == 0:
+        return x
+    step = lsq_linear(
+        qp.A[:, moving],
+        qp.b - qp.A @ x,
+        bounds=(qp.lb[moving] - x[moving], qp.ub[moving] - x[moving]),
+        method="bvls",
+        tol=1e-14,
+    )
+    x = x.copy()
+    x[moving] = np.clip(x[moving] + step.x, qp.lb[moving], qp.ub[moving])
+    return x
 
 
 def primal_active_set(
@@ -93,10 +113,11 @@ def primal_active_set(
     """Primal active-set steps from a feasible x whose fixed variables are at their bounds.
 
     Returns ``(x, y, partition, residual)`` when a stationary point's
-    residual meets ``tol``; None when a solve fails, a partition repeats,
-    or after ``PRIMAL_STEPS``.
+    residual meets ``tol``; None when a solve fails, a partition repeats
+    under Bland's rule, or after ``PRIMAL_STEPS``.
     """
     seen = set()
+    bland = False
     for _ in range(PRIMAL_STEPS):
         _deadline.check()
         solved = solve_on_partition(qp, x, part, y)
@@ -116,8 +137,14 @@ def primal_active_set(
             return (x, y, part, res) if res <= tol else None
         key = (part.lower.tobytes(), part.upper.tobytes())
         if key in seen:
-            return None
+            # Cycling at a degenerate vertex (blocked steps of length 0):
+            # from here the first wrong sign by index is freed, Bland's rule.
+            if bland:
+                return None
+            bland, seen = True, set()
         seen.add(key)
+        if bland:
+            j = int(np.flatnonzero(wrong > SIGN_ROUNDING)[0])
         lower, upper = part.lower.copy(), part.upper.copy()
         lower[j] = upper[j] = False
         part = Partition(lower, upper)

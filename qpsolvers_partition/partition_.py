@@ -285,6 +285,17 @@ def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Resul
     The interior point method goes first in that last resort, unless it
     already ran before the dual iteration (``interior`` False): it is
     deterministic, and would only fail again.
+
+    With a diagonal P, when all of that fails, the dual iteration runs once
+    more with the inexact line search (Illinois on the slope) in place of
+    the exact maximiser along each step. The exact one ends nearer the
+    solution (a full-body pose 1e-9 inside capacity: 140 -> 75 steps,
+    177 -> 5.4 ms, no crossover), but at capacity with curvatures 1e-3 to
+    1e3 each line search leaves the crossover its own degenerate vertices,
+    where its primal steps can cycle: of 6000 such problems
+    (``tests/test_muscles.py``'s ``_wide_at_capacity``) 10 failed with the
+    exact steps alone and 6 with Illinois alone (session 18), 5 with this
+    rerun.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True)
     rank_lost = result.status == RANK_DEFICIENT
@@ -297,7 +308,13 @@ def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Resul
     )
     if found is not None:
         return _after(result, found)
-    return solve_dual(qp, options, seed, cross_over=True) if rank_lost else result
+    if rank_lost:
+        return solve_dual(qp, options, seed, cross_over=True)
+    if qp.diag is not None:
+        inexact = solve_dual(qp, options, seed, cross_over=True, exact_steps=False)
+        if not _needs_last_resort(inexact, options):
+            return _after(result, inexact)
+    return result
 
 
 def _solve_semidefinite(qp: BoxQP, options: Settings, seed, anchor) -> tuple[Result, dict]:

@@ -1,8 +1,13 @@
-"""The inner box QP of a non-diagonal P: x(y) = argmin over the box of 1/2 x'Px + c'x."""
+"""The inner box QP of a non-diagonal P: x(y) = argmin over the box of 1/2 x'Px + c'x.
+
+And, for a diagonal P, the maximiser of the dual along a line (the exact line search).
+"""
 
 import numpy as np
 import pytest
 import qpsolvers
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from problems import PEERS
 
 from qpsolvers_partition._box import DenseCurvature
@@ -49,3 +54,35 @@ def test_ill_conditioned_box_qp_is_solved_by_the_primal_fallback(seed):
         peer = qpsolvers.solve_qp(P, c, lb=lb, ub=ub, solver="daqp", **PEERS["daqp"])
         objective = lambda v: 0.5 * v @ P @ v + c @ v  # noqa: E731
         assert objective(x) <= objective(peer) + 1e-12 * max(1.0, abs(objective(peer)))
+
+
+@settings(deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([0.0, 1e-6, 1.0]))
+def test_the_maximiser_on_a_line_is_where_the_slope_vanishes(seed, mu):
+    # The dual of a diagonal P along a step: concave, piecewise quadratic.
+    from qpsolvers_partition._active_set import maximiser_on_line
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 40))
+    p = 10.0 ** rng.uniform(-3, 3, n)
+    lb = np.where(rng.random(n) < 0.1, -np.inf, -rng.random(n))
+    ub = np.where(rng.random(n) < 0.1, np.inf, rng.random(n))
+    pinned = rng.random(n) < 0.1
+    ub[pinned] = lb[pinned] = np.where(np.isfinite(lb[pinned]), lb[pinned], 0.0)
+    c, w = rng.standard_normal(n), rng.standard_normal(n)
+    w[rng.random(n) < 0.2] = 0.0
+    db, r, dd = float(rng.standard_normal()), float(rng.standard_normal()), 1.0 + rng.random()
+
+    def slope(t):
+        return float(w @ np.clip(-(c + t * w) / p, lb, ub)) - db - mu * (r + t * dd)
+
+    t = maximiser_on_line(c, w, p, lb, ub, db, mu, r, dd)
+    if not slope(0.0) > 0.0:
+        assert t is None
+        return
+    if t is None:  # unbounded: the slope stays positive however far
+        assert mu == 0.0 and slope(1e12) > 0.0
+        return
+    size = float(np.abs(w) @ np.abs(np.clip(-(c + t * w) / p, lb, ub))) + abs(db)
+    size += mu * (abs(r) + t * dd)
+    assert t > 0.0 and abs(slope(t)) <= 1e-11 * max(1.0, size)

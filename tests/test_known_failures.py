@@ -51,15 +51,16 @@ def test_wide_curvature_range_solves():
 
 
 @pytest.mark.parametrize(
-    "seed, safeguard", [(2, "primal_repair"), (36, "interior_point"), (55, "primal_repair")]
+    "seed, safeguard", [(2, "primal_repair"), (9, "interior_point"), (55, "primal_repair")]
 )
 def test_wide_curvature_solved_by_a_fallback(seed, safeguard):
-    # The dual iteration ends max_iter on 2 and 36 (seed 8, stalled until it
-    # went on after its first stalls, is now solved by the iteration itself).
-    # It stalls on 55. The augmented Lagrangian solved all three until
-    # session 12; the crossover's primal repair now solves 55 after the
-    # stall and 2 after max_iter (a default max_iter is not a budget), and
-    # the interior point method 36 (the augmented Lagrangian until session 17).
+    # The dual iteration ends max_iter on 2 (seed 8, stalled until it went
+    # on after its first stalls, is now solved by the iteration itself, and
+    # so is 36 since session 19's exact line search; the interior point
+    # method solved it before). It stalls on 55. The augmented Lagrangian
+    # solved 2 and 55 until session 12; the crossover's primal repair now
+    # solves 55 after the stall and 2 after max_iter (a default max_iter is
+    # not a budget), and the interior point method 9.
     problem = wide_curvature_problem(seed)
     sol = solve(problem)
     assert sol.found and safeguard in sol.extras["safeguards"]
@@ -89,11 +90,12 @@ def test_a_lowered_max_iter_is_a_budget(seed, monkeypatch):
         assert sol.found and "crossover" in sol.extras["safeguards"]
 
 
-@pytest.mark.parametrize("seed, safeguard", [(2, "primal_repair"), (36, "interior_point")])
+@pytest.mark.parametrize("seed, safeguard", [(2, "primal_repair"), (9, "interior_point")])
 def test_max_iter_of_200_keeps_the_last_resort(seed, safeguard):
     # 200 was the default before it grew with n: given explicitly it is not
     # a budget, and the exact solves after max_iter (seed 2: the crossover's
-    # primal repair) and the last resort (seed 36) still run.
+    # primal repair) and the last resort (seed 9; 36 until session 19's
+    # exact line search, which solves it in the dual iteration) still run.
     sol = solve(wide_curvature_problem(seed), max_iter=200)
     assert sol.found and safeguard in sol.extras["safeguards"]
 

@@ -1,5 +1,7 @@
 """The seed paper's size: 508 muscles, 30 joint torques, activations in [0, 1]."""
 
+import functools
+
 import numpy as np
 import pytest
 import qpsolvers
@@ -8,8 +10,19 @@ from problems import PEERS, edge_load_problem, kkt_rel, qpsolvers_kkt_rel, solve
 from comparisons.bench import at_capacity
 from comparisons.corpora.myosim import load_bundled
 from comparisons.corpora.synthetic import muscle_problem
-from qpsolvers_partition import COMPILED, _newton
+from qpsolvers_partition import COMPILED, _active_set, _newton, partition_
 from qpsolvers_partition.partition_ import default_max_iter
+
+
+@pytest.fixture
+def illinois(monkeypatch):
+    """The inexact line search (Illinois on the slope), the rerun of a failed exact one.
+
+    The kernel's handoffs below were found with it (sessions 10-18); with the
+    exact maximiser along each step the same problems converge in the kernel.
+    """
+    inexact = functools.partial(_active_set.solve_dual, exact_steps=False)
+    monkeypatch.setattr(partition_, "solve_dual", inexact)
 
 
 def as_problem(mp):
@@ -74,15 +87,16 @@ def test_torques_at_the_edge_of_capacity(seed):
     _assert_piqp_objective(problem, sol.obj)
 
 
-@pytest.mark.parametrize("seed", [31, 71, 110, 167, 170])
+@pytest.mark.parametrize("seed", [31, 71, 104, 167, 170])
 def test_edge_of_capacity_one_bound_from_the_exact_partition(seed):
     # The dual iteration stalls one bound from the exact partition (44 free
     # variables for 45 rows at seed 104, so no solution on it); the
     # crossover frees single bounds, in three orders, and keeps the exact
     # solve that meets tol (the right one: 20th weakest at seed 104, 18th
     # by the residual at the least-squares point at 71, 29th by the
-    # residual at the point at 116). Since session 12 the compiled steps go
-    # on to 500, and 104 and 116 end at the exact partition's polish.
+    # residual at the point at 116). From session 12 to 18 the compiled
+    # steps ended 104 and 116 at the exact partition's polish; since session
+    # 19's exact line search 110 and 116 end there, 104 at the crossover.
     problem = edge_load_problem(seed)
     sol = solve(problem)
     assert sol.found and "crossover" in sol.extras["safeguards"]
@@ -147,6 +161,7 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+@pytest.mark.usefixtures("illinois")
 def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
     # A full-body pose at capacity with random muscle weights (`python -m
     # comparisons capacity`, problem 133): the kernel stops after a line
@@ -163,6 +178,7 @@ def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
+@pytest.mark.usefixtures("illinois")
 def test_at_capacity_a_proximal_step_without_increase_is_retried(monkeypatch):
     # Capacity problem 145 (random muscle weights, 1e-6 inside capacity):
     # fewer muscles are free than there are torques for most steps, so S is
@@ -182,6 +198,7 @@ def test_at_capacity_a_proximal_step_without_increase_is_retried(monkeypatch):
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
 @pytest.mark.parametrize("seed", [128, 153])
+@pytest.mark.usefixtures("illinois")
 def test_after_retries_the_kernel_hands_on_the_smaller_proximal_weight(monkeypatch, seed):
     # Wide curvatures at capacity, 1e-9 inside a vertex of what the muscles
     # can produce: the kernel retried proximal steps (above) and then
@@ -266,9 +283,10 @@ def test_out_of_steps_the_exact_solves_still_run():
     # the crossover from the last point finds the solution, as after a
     # stall. A review found such problems when the kernel's cap went from 50
     # to 500 steps (seed 185 then ran 1248 steps, 3n; since session 13's
-    # triangular solves it converges in 116: rounding decides the path).
-    # Under a budget (max_iter below 200) nothing runs after it.
-    problem = _wide_at_capacity(490)
+    # triangular solves it converges in 116: rounding decides the path;
+    # seed 490 did until session 19's exact line search, with which it
+    # converges). Under a budget (max_iter below 200) nothing runs after it.
+    problem = _wide_at_capacity(1725)
     sol = solve(problem)
     assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
     assert sol.extras["iterations"] == default_max_iter(problem.q.size)

@@ -111,7 +111,7 @@ def test_only_small_dense_problems_with_a_diagonal_P_are_repaired(monkeypatch):
     assert calls == []
     qp = normalize(*problem.unpack())
     _primal.primal_repair(qp, np.zeros(30), _partition(30), np.zeros(8), 1e-12)
-    assert len(calls) == 1
+    assert len(calls) >= 1
 
 
 def test_only_the_dual_iterations_crossover_repairs():
@@ -136,3 +136,21 @@ def test_only_the_dual_iterations_crossover_repairs():
     found = _crossover.crossover(qp, x, part, y, 1e-12, repair=True)
     assert found is not None and found[4] == ("crossover", "primal_repair")
     assert np.abs(found[0] - x).max() <= 1e-10
+
+
+def test_the_free_variables_meet_the_rows_first():
+    # The fixed variables at their bounds and rows 1e-3 off: 10 free
+    # variables can meet 8 rows, and the fixed ones stay at their bounds
+    # (BVLS over all of them leaves most a rounding off their bounds); 3
+    # free ones cannot, and the rest move too.
+    problem = random_problem(3, 30, 8, load=1.0)
+    qp = normalize(*problem.unpack())
+    rng = np.random.default_rng(0)
+    for n_fixed in (20, 27):
+        part = _partition(30, lower=range(0, n_fixed, 2), upper=range(1, n_fixed, 2))
+        x0 = np.where(part.lower, qp.lb, np.where(part.upper, qp.ub, 0.5 * (qp.lb + qp.ub)))
+        qp.b[:] = qp.A @ x0 + 1e-3 * rng.standard_normal(8)
+        x, found = _primal.feasible_point(qp, x0, part, (part.free, qp.lb < qp.ub))
+        assert np.abs(qp.A @ x - qp.b).max() <= 1e-10 * max(1.0, np.abs(qp.b).max())
+        kept = (found.lower == part.lower) & (found.upper == part.upper)
+        assert kept[:n_fixed].all() == (n_fixed == 20)

@@ -470,13 +470,14 @@ def test_narrow_staircase_with_a_row_in_other_units(scale):
 
 
 def test_dense_narrow_staircase_solves_within_the_default_max_iter():
-    # Dense: no rank exit, the dual iteration crawls all the way (503 steps).
+    # Dense: no rank exit, the dual iteration crawls all the way (503 steps;
+    # 294 since session 19's exact line search).
     base = narrow_staircase_problem(1, 3000.0, m=300)
     problem = qpsolvers.Problem(
         base.P.toarray(), base.q, A=base.A.toarray(), b=base.b, lb=base.lb, ub=base.ub
     )
     sol = solve(problem)
-    assert sol.found and sol.extras["iterations"] > 400
+    assert sol.found and sol.extras["iterations"] > 200
     _assert_matches_clarabel(problem, sol)
 
 
