@@ -144,9 +144,13 @@ def _free_slacks(qp: BoxQP, free: np.ndarray) -> tuple | None:
     if not candidate.any():
         return None
     cols = np.flatnonzero(candidate)
-    A_c = spa.csc_matrix(A[:, cols])
-    A_c.eliminate_zeros()
-    rows, entries = A_c.indices, A_c.data
+    if spa.issparse(A):
+        A_c = spa.csc_matrix(A[:, cols])
+        A_c.eliminate_zeros()
+        rows, entries = A_c.indices, A_c.data
+    else:  # a dense A: no sparse matrix for a few columns (0.2 ms, an IK-sized polish's half)
+        rows = np.argmax(A[:, cols] != 0.0, axis=0)
+        entries = A[rows, cols]
     # One per row: a row with two free slacks is left as it is.
     alone = np.bincount(rows, minlength=qp.m)[rows] == 1
     if not alone.any():
