@@ -251,6 +251,10 @@ def test_capacity_command_solves_every_pose_at_capacity(capsys):
     assert capacity.main(["--draws", "1", "--solvers", "partition"]) == 0
     out = capsys.readouterr().out
     assert "partition  solved 49/49" in out
+    # Deltas of one's own: 1e-9 inside capacity, the hardest measured.
+    assert capacity.main(["--draws", "1", "--solvers", "partition", "--distances", "1e-9"]) == 0
+    out = capsys.readouterr().out
+    assert "partition  solved 49/49" in out and "@1e-09" in out and "@1e-06" not in out
 
 
 @pytest.mark.skipif("piqp" not in qpsolvers.available_solvers, reason="PIQP not installed")
