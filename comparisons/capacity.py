@@ -1,6 +1,7 @@
 """Muscles at capacity: every bundled MyoSuite pose with torques just inside what it can produce.
 
-``python -m comparisons capacity [--draws N] [--solvers a,b] [--seed S] [--distances d1,d2]``
+``python -m comparisons capacity [--draws N] [--solvers a,b] [--seed S] [--distances a,b]
+[--wide]``
 
 For each of ``--draws`` rounds and each bundled pose (feasible or not as
 bundled: the torques are made here), b = A x* with x* = (1 - delta) v +
@@ -8,7 +9,8 @@ delta u: v the vertex of the box that maximises w'Ax for a random w, u a
 random point of the box, delta drawn from 1e-6, 1e-4 and 1e-2 (the frames
 of a maximal effort; ``--distances`` gives others). Muscle weights
 P = diag(p), p = 10^U(-1, 1) for half of the problems and 1 for the
-others; q = 0. Each solver is called once a
+others; q = 0. With ``--wide``, p = 10^U(-3, 3) and q normal times 0,
+0.01, 1 or 100 (as ``tests/test_muscles.py``'s ``_wide_at_capacity``). Each solver is called once a
 problem (PIQP and Clarabel at 1e-10, DAQP at its tight tolerance): a
 problem counts as solved when x meets the rows to 1e-8 of max |b| and the
 box to 1e-9. Prints, per solver, the problems solved, the total and the
@@ -40,7 +42,7 @@ SETTINGS = {
 
 
 def problems(
-    draws: int, seed: int, distances: tuple = DISTANCES
+    draws: int, seed: int, distances: tuple = DISTANCES, wide: bool = False
 ) -> list[tuple[tuple, qpsolvers.Problem]]:
     """``((m, n, delta), problem)`` for ``draws`` rounds over the bundled poses."""
     rng = np.random.default_rng(seed)
@@ -52,9 +54,14 @@ def problems(
             m, n = A.shape
             delta = float(rng.choice(distances))
             b = torques_at_capacity(A, lb, ub, delta, rng)
-            p = 10.0 ** rng.uniform(-1.0, 1.0, n) if rng.random() < 0.5 else np.ones(n)
+            if wide:
+                p = 10.0 ** rng.uniform(-3.0, 3.0, n)
+                q = rng.standard_normal(n) * float(rng.choice([0.0, 0.01, 1.0, 100.0]))
+            else:
+                p = 10.0 ** rng.uniform(-1.0, 1.0, n) if rng.random() < 0.5 else np.ones(n)
+                q = np.zeros(n)
             P = spa.diags(p, format="csc")
-            problem = qpsolvers.Problem(P, np.zeros(n), A=A, b=b, lb=lb, ub=ub)
+            problem = qpsolvers.Problem(P, q, A=A, b=b, lb=lb, ub=ub)
             out.append(((m, n, delta), problem))
     return out
 
@@ -78,13 +85,14 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--distances", default=",".join(f"{d:g}" for d in DISTANCES), help="deltas, a,b,..."
     )
+    parser.add_argument("--wide", action="store_true", help="curvatures 1e-3 to 1e3, random q")
     args = parser.parse_args(argv)
     distances = tuple(float(d) for d in args.distances.split(","))
     warnings.simplefilter("ignore")
     names = [s for s in args.solvers.split(",") if s in qpsolvers.available_solvers]
     env = environment.describe()
     print("environment: " + ", ".join(f"{k}={v}" for k, v in env.items()))
-    cases = problems(args.draws, args.seed, distances)
+    cases = problems(args.draws, args.seed, distances, args.wide)
     print(f"{len(cases)} problems ({args.draws} draws x {len(cases) // max(args.draws, 1)} poses)")
     for name in names:
         total, count, slowest, by = 0.0, 0, 0.0, defaultdict(list)

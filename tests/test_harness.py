@@ -255,6 +255,11 @@ def test_capacity_command_solves_every_pose_at_capacity(capsys):
     assert capacity.main(["--draws", "1", "--solvers", "partition", "--distances", "1e-9"]) == 0
     out = capsys.readouterr().out
     assert "partition  solved 49/49" in out and "@1e-09" in out and "@1e-06" not in out
+    # Wide curvatures and a linear term, as tests/test_muscles.py's _wide_at_capacity.
+    wide = capacity.problems(1, 0, wide=True)
+    curvatures = np.concatenate([problem.P.diagonal() for _, problem in wide])
+    assert curvatures.min() < 1e-2 and curvatures.max() > 1e2
+    assert any(np.abs(problem.q).max() > 0.0 for _, problem in wide)
 
 
 @pytest.mark.skipif("piqp" not in qpsolvers.available_solvers, reason="PIQP not installed")
