@@ -282,25 +282,33 @@ def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Resul
     of condition 1e16 (``tests/test_known_failures.py``) the dual iteration
     failed 17 of 60 problems and the augmented Lagrangian solved 15 of them
     exactly, in 0.05-0.1 s each. The same holds for a non-diagonal definite P.
-    The interior point method goes first in that last resort, unless it
+    The interior point method goes before it in that last resort, unless it
     already ran before the dual iteration (``interior`` False): it is
     deterministic, and would only fail again.
 
-    With a diagonal P, when all of that fails, the dual iteration runs once
-    more with the inexact line search (Illinois on the slope) in place of
-    the exact maximiser along each step. The exact one ends nearer the
+    With a diagonal P the last resort starts with the dual iteration run
+    once more with the inexact line search (Illinois on the slope) in place
+    of the exact maximiser along each step. The exact one ends nearer the
     solution (a full-body pose 1e-9 inside capacity: 140 -> 75 steps,
     177 -> 5.4 ms, no crossover), but at capacity with curvatures 1e-3 to
     1e3 each line search leaves the crossover its own degenerate vertices,
     where its primal steps can cycle: of 6000 such problems
     (``tests/test_muscles.py``'s ``_wide_at_capacity``) 10 failed with the
     exact steps alone and 6 with Illinois alone (session 18), 5 with this
-    rerun.
+    rerun. It goes before the interior point method and the augmented
+    Lagrangian: of the 21 such problems of three families that reached the
+    last resort (capacity ``--wide``, ``_wide_at_capacity``,
+    ``wide_curvature_problem``), the rerun solved 19, the interior point
+    method 1 and the augmented Lagrangian none.
     """
     result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True)
     rank_lost = result.status == RANK_DEFICIENT
     if not (rank_lost or _needs_last_resort(result, options)):
         return result
+    if qp.diag is not None and not rank_lost:
+        inexact = solve_dual(qp, options, seed, cross_over=True, exact_steps=False)
+        if not _needs_last_resort(inexact, options):
+            return _after(result, inexact)
     # From 0: a rank exit is a cold start (no initvals), and a failed
     # iteration's last point is no better a start.
     found = (solve_interior(qp, options) if interior else None) or solve_alm(
@@ -308,13 +316,7 @@ def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Resul
     )
     if found is not None:
         return _after(result, found)
-    if rank_lost:
-        return solve_dual(qp, options, seed, cross_over=True)
-    if qp.diag is not None:
-        inexact = solve_dual(qp, options, seed, cross_over=True, exact_steps=False)
-        if not _needs_last_resort(inexact, options):
-            return _after(result, inexact)
-    return result
+    return solve_dual(qp, options, seed, cross_over=True) if rank_lost else result
 
 
 def _solve_semidefinite(qp: BoxQP, options: Settings, seed, anchor) -> tuple[Result, dict]:
