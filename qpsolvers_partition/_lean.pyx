@@ -729,12 +729,14 @@ def newton_loop(
     The first step goes from the KKT point of the seeded partition
     (``lower_in``, ``upper_in``; variables with lb = ub are fixed whatever
     the seed) at y = 0. As in ``_active_set.solve_dual``: a unit step without
-    sufficient increase goes through the line search (geometric bracketing, then
-    Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
+    sufficient increase goes through the line search (with ``exact``, the
+    maximiser on [0, 1] from the slope's breakpoints; else, or when rounding
+    refuses it, geometric bracketing, then Illinois); on a singular S the iteration maximises d - mu/2 |y - anchor|^2
     (``prox_start`` times the largest diagonal entry of S at first) and moves
     the anchor, dividing mu by 10, whenever |ascent| <= ``prox_solved`` |g|.
-    A nearly linear piece gets a longer step (geometric extension, then
-    Illinois), as in the globalised iteration. A proximal step whose line
+    A nearly linear piece gets a longer step (geometric extension, then the
+    maximiser inside the last interval, or Illinois), as in the globalised
+    iteration. A proximal step whose line
     search finds no increase, though it predicted one above d's rounding, is
     retried from the same point with mu ``prox_retry`` times larger
     (anchored there), up to ``prox_start`` times S's largest diagonal entry.
