@@ -129,6 +129,19 @@ def _assert_piqp_objective(problem, objective: float) -> None:
     assert abs(objective - peer_obj) <= 1e-8 * max(1.0, abs(peer_obj))
 
 
+def test_one_in_a_billion_inside_capacity_needs_no_crossover():
+    # A full-body pose (71 x 416) with torques 1e-9 of the box inside what
+    # the muscles can produce. With the Illinois line search the dual
+    # iteration stalled after 113 steps and the crossover's primal repair
+    # finished (0.3-0.45 s); with the exact maximiser along each step it
+    # converges itself, in 83 steps and about 10 ms (session 19).
+    problem = at_capacity(_full_body_poses()[0], 1e-9, 0)
+    sol = solve(problem)
+    assert sol.found and qpsolvers_kkt_rel(sol) <= 1e-12
+    assert "crossover" not in sol.extras["safeguards"] and sol.extras["iterations"] < 100
+    _assert_daqp_x(problem, sol)
+
+
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
 def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
     # A full-body pose (71 x 416) with torques 1e-6 of the box inside what
