@@ -519,13 +519,16 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
     cdef Py_ssize_t n = c0.shape[0], j, e, count = 0
     cdef double a, z, start, end, rate, left, right, inside, value, nxt, t
     for j in range(n):
-        if w[j] == 0.0:
+        # A pinned variable is never free; its two events (qsort keeps no
+        # order among ties) would add and take away a kink that can drown
+        # the rate beneath (p = 1e-10, w = 1e6: 1e22; a review).
+        if w[j] == 0.0 or lb[j] == ub[j]:
             continue
         a = -(c0[j] + lb[j] * p[j]) / w[j]
         z = -(c0[j] + ub[j] * p[j]) / w[j]
         start = _smaller(a, z)
         end = _larger(a, z)
-        # Pinned variables and infinite bounds give NaN or infinite times: no event.
+        # Infinite bounds give NaN or infinite times: no event.
         if lo < start < hi:
             events[count].t = start
             events[count].change = -w[j] * w[j] * inv_p[j]
