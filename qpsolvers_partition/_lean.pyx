@@ -517,7 +517,9 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
     holds 2n. -1 when rounding contradicts the bracket.
     """
     cdef Py_ssize_t n = c0.shape[0], j, e, count = 0
-    cdef double a, z, start, end, rate, left, right, inside, value, nxt, t
+    cdef double a, z, start, end, kink, left, right, value, nxt, t
+    # The rate on the first piece, from the variables free just past lo.
+    cdef double rate = -mu * dd
     for j in range(n):
         # A pinned variable is never free; its two events (qsort keeps no
         # order among ties) would add and take away a kink that can drown
@@ -528,20 +530,22 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
         z = -(c0[j] + ub[j] * p[j]) / w[j]
         start = _smaller(a, z)
         end = _larger(a, z)
+        kink = w[j] * w[j] * inv_p[j]
+        if start <= lo < end:
+            rate -= kink
         # Infinite bounds give NaN or infinite times: no event.
         if lo < start < hi:
             events[count].t = start
-            events[count].change = -w[j] * w[j] * inv_p[j]
+            events[count].change = -kink
             count += 1
         if lo < end < hi:
             events[count].t = end
-            events[count].change = w[j] * w[j] * inv_p[j]
+            events[count].change = kink
             count += 1
     qsort(events, count, sizeof(Event), _by_time)
     left = lo
     right = hi
     value = _slope_at(c0, w, inv_p, lb, ub, lo) - db - mu * (r + lo * dd)
-    rate = _rate_at(c0, w, p, inv_p, lb, ub, 0.5 * (lo + (events[0].t if count else hi)), mu, dd)
     for e in range(count):
         nxt = value + rate * (events[e].t - left)
         if nxt <= 0.0:
@@ -550,12 +554,13 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
         value = nxt
         rate += events[e].change
         left = events[e].t
-    # On the piece found, the slope and its rate afresh: the sums above
-    # carry the rounding of every earlier piece.
-    rate = _rate_at(c0, w, p, inv_p, lb, ub, 0.5 * (left + right), mu, dd)
+    if left > lo:
+        # Past the first piece, its slope and rate afresh: the sums above
+        # carry the rounding of every earlier piece.
+        rate = _rate_at(c0, w, p, inv_p, lb, ub, 0.5 * (left + right), mu, dd)
+        value = _slope_at(c0, w, inv_p, lb, ub, left) - db - mu * (r + left * dd)
     if not rate < 0.0:
         return -1.0
-    value = _slope_at(c0, w, inv_p, lb, ub, left) - db - mu * (r + left * dd)
     t = left - value / rate
     return _smaller(_larger(t, left), right)
 
