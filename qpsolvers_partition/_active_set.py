@@ -382,16 +382,17 @@ def maximiser_on_line(c, w, p, lb, ub, db: float, mu: float, r: float, dd: float
     values = slope + np.concatenate([[0.0], np.cumsum(rates[:-1] * np.diff(knots))])
     down = np.flatnonzero(values <= 0.0)
     k = (down[0] if down.size else knots.size) - 1
-    # On the piece found, the slope and its rate afresh: the sums above
-    # carry the rounding of every earlier piece (1e-10 of t where mu is tiny).
     left = float(knots[k])
     right = float(knots[k + 1]) if k + 1 < knots.size else np.inf
-    inside = left + 1.0 if right == np.inf else 0.5 * (left + right)
-    rate = -float(kink[moving & (start < inside) & (end > inside)].sum()) - mu * dd
+    if k > 0:
+        # Past the first piece, its slope and rate afresh: the sums above
+        # carry the rounding of every earlier piece (1e-10 of t where mu is tiny).
+        inside = left + 1.0 if right == np.inf else 0.5 * (left + right)
+        rate = -float(kink[moving & (start < inside) & (end > inside)].sum()) - mu * dd
+        slope = float(w @ np.clip(-(c + left * w) / p, lb, ub)) - db - mu * (r + left * dd)
     if not rate < 0.0:
         return None
-    at_left = float(w @ np.clip(-(c + left * w) / p, lb, ub)) - db - mu * (r + left * dd)
-    return min(max(left - at_left / rate, left), right)
+    return min(max(left - slope / rate, left), right)
 
 
 def _sufficient_increase(it: _Iterate, trial: _Iterate, s0: float, s1: float) -> bool:
