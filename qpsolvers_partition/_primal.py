@@ -113,11 +113,10 @@ def primal_active_set(
     """Primal active-set steps from a feasible x whose fixed variables are at their bounds.
 
     Returns ``(x, y, partition, residual)`` when a stationary point's
-    residual meets ``tol``; None when a solve fails, a partition repeats
-    under Bland's rule, or after ``PRIMAL_STEPS``.
+    residual meets ``tol``; None when a solve fails, a partition repeats,
+    or after ``PRIMAL_STEPS``.
     """
     seen = set()
-    bland = False
     for _ in range(PRIMAL_STEPS):
         _deadline.check()
         solved = solve_on_partition(qp, x, part, y)
@@ -137,14 +136,8 @@ def primal_active_set(
             return (x, y, part, res) if res <= tol else None
         key = (part.lower.tobytes(), part.upper.tobytes())
         if key in seen:
-            # Cycling at a degenerate vertex (blocked steps of length 0):
-            # from here the first wrong sign by index is freed, Bland's rule.
-            if bland:
-                return None
-            bland, seen = True, set()
+            return None
         seen.add(key)
-        if bland:
-            j = int(np.flatnonzero(wrong > SIGN_ROUNDING)[0])
         lower, upper = part.lower.copy(), part.upper.copy()
         lower[j] = upper[j] = False
         part = Partition(lower, upper)
