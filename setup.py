@@ -1,8 +1,9 @@
-"""Build of the compiled kernel; the rest of the metadata is in pyproject.toml.
+"""Build of the compiled kernels; the rest of the metadata is in pyproject.toml.
 
-The kernel (``qpsolvers_partition/_lean.pyx``) is optional: where it cannot
-be compiled the package installs anyway and runs the same loop in numpy,
-several times slower at muscle sizes (see docs/results.md).
+The kernels (``qpsolvers_partition/*.pyx``) are optional: where they cannot
+be compiled the package installs anyway and runs the same loops in numpy
+(several times slower at muscle sizes, see docs/results.md) and the sparse
+factorisations in SuperLU.
 """
 
 from Cython.Build import cythonize
@@ -17,6 +18,11 @@ setup(
             Extension(
                 "qpsolvers_partition._dual_kernel",
                 ["qpsolvers_partition/_dual_kernel.pyx"],
+                optional=True,
+            ),
+            Extension(
+                "qpsolvers_partition._sparse_ldl",
+                ["qpsolvers_partition/_sparse_ldl.pyx"],
                 optional=True,
             ),
         ],

@@ -16,6 +16,11 @@ import numpy as np
 import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 
+try:
+    from ._sparse_ldl import SymbolicLDL
+except ImportError:  # not built: SuperLU's LU alone
+    SymbolicLDL = None
+
 # Changed diagonal entries up to which a step reuses the last factor, the
 # residual (relative to the largest term of the system) such a solve must
 # reach at least, and how far it may round worse than the factor did.
@@ -73,6 +78,11 @@ class NewtonSystem:
         self.order: np.ndarray | None = None
         self.source: np.ndarray | None = None
         self.reordered: spa.csc_matrix | None = None
+        # The compiled L D L' in that order: its analysis, the upper triangle's
+        # pattern, and where each of its entries comes from.
+        self._symbolic = None
+        self._upper_pattern: tuple | None = None
+        self._upper_source: np.ndarray | None = None
         # The last factorisation: its solve, its diagonal, and K^-1 e_i of updated entries.
         self._solve = None
         self._factored: np.ndarray | None = None
@@ -123,9 +133,13 @@ class NewtonSystem:
                 self._solve = lu.solve
                 self._reorder(lu)
                 return True
-            K = self.reordered
-            K.data = data[self.source]
-            lu = spla.splu(K, permc_spec="NATURAL", **options)
+            lu = None
+            if self._symbolic is not None:
+                lu = self._symbolic.factor(*self._upper_pattern, data[self._upper_source])
+            if lu is None:  # a zero diagonal pivot, or no compiled L D L'
+                K = self.reordered
+                K.data = data[self.source]
+                lu = spla.splu(K, permc_spec="NATURAL", **options)
         except RuntimeError:  # exactly singular
             self._solve = None
             return False
@@ -194,6 +208,14 @@ class NewtonSystem:
         reordered.sort_indices()
         self.source = reordered.data.astype(np.int64) - 1
         self.order, self.reordered = order, reordered
+        if SymbolicLDL is not None:
+            columns = outer_indices(reordered)
+            upper = reordered.indices <= columns
+            self._upper_source = self.source[upper]
+            counts = np.bincount(columns[upper], minlength=order.size)
+            indptr = np.concatenate([[0], np.cumsum(counts)])
+            self._upper_pattern = (indptr, reordered.indices[upper])
+            self._symbolic = SymbolicLDL(*self._upper_pattern)
 
 
 def outer_indices(M) -> np.ndarray:

@@ -95,7 +95,7 @@ class SparseSchurNewton(SchurNewton):
 
     def _factor_S(self, inverse: np.ndarray, c: np.ndarray):
         S = sparse_gram(self.plan, inverse).matrix
-        lu = ldl(spa.csc_matrix(S + spa.diags(c[self.plan.order])), 0.0)
+        lu = ldl(spa.csc_matrix(S + spa.diags(c[self.plan.order])), 0.0, self.plan.symbolic)
         return None if lu is None else SparseReducedSystem(lu, self.plan.order)
 
     def _solve_S(self, g: np.ndarray) -> np.ndarray:

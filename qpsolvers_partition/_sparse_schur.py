@@ -4,9 +4,10 @@ With a diagonal P the Newton step of the dual solves S dy = g with
 S = A_F diag(1 / p_F) A_F'. For a sparse A with many rows a dense S costs
 m^2 memory and m^3 / 3 flops per factorisation, while S itself is often as
 sparse as A (grids, staircases, control problems). There S stays CSC and is
-factored by SuperLU in symmetric mode: diagonal pivots only
-(``diag_pivot_thresh=0``), which a positive definite matrix never needs to
-avoid, so the LU factor is L D L' and the pivots are D. A pivot at or below
+factored with diagonal pivots only, which a positive definite matrix never
+needs to avoid: by the compiled L D L' (``_sparse_ldl``) where it is built,
+else by SuperLU in symmetric mode (``diag_pivot_thresh=0``), whose LU factor
+is then L D L' with the pivots D. A pivot at or below
 ``RANK_TOL`` times the largest diagonal entry of S, a non-positive one, an
 off-diagonal pivot or an exactly zero column (a row whose variables are all
 fixed) all mean that A_F has lost rank, as the Cholesky test of the dense path.
@@ -28,6 +29,11 @@ import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 
 from ._kkt import RANK_TOL, SPARSE_MIN_ROWS, gram_dense_by_a_column
+
+try:
+    from ._sparse_ldl import SymbolicLDL
+except ImportError:  # not built: SuperLU's LU alone
+    SymbolicLDL = None
 
 # The switch from the dense S, measured on this machine (one BLAS thread; a
 # whole step: build S, factor, solve, 80% of the variables free):
@@ -65,6 +71,8 @@ class SparseGramPlan:
     order: np.ndarray
     #: A with its rows in that order, CSC (free columns are sliced out).
     A: spa.csc_matrix
+    #: The compiled L D L's analysis of A A' in that order (None where not built).
+    symbolic: object = None
 
 
 def sparse_gram_plan(A) -> SparseGramPlan | None:
@@ -82,9 +90,21 @@ def sparse_gram_plan(A) -> SparseGramPlan | None:
     if key not in _ORDERS:
         if len(_ORDERS) >= ORDERS_KEPT:
             del _ORDERS[next(iter(_ORDERS))]
-        _ORDERS[key] = _gram_order(A)
-    order = _ORDERS[key]
-    return None if order is None else SparseGramPlan(order, spa.csc_matrix(A[order]))
+        order = _gram_order(A)
+        _ORDERS[key] = None if order is None else (order, _symbolic_gram(A[order]))
+    if _ORDERS[key] is None:
+        return None
+    order, symbolic = _ORDERS[key]
+    return SparseGramPlan(order, spa.csc_matrix(A[order]), symbolic)
+
+
+def _symbolic_gram(A: spa.csc_matrix):
+    """The analysis of A A' (every S = A_F diag(w) A_F' has its pattern inside it)."""
+    if SymbolicLDL is None:
+        return None
+    pattern = spa.triu(abs(A) @ abs(A).T + spa.eye(A.shape[0]), format="csc")
+    pattern.sort_indices()
+    return SymbolicLDL(pattern.indptr, pattern.indices)
 
 
 # A column in more than this fraction of the rows is dense; at most this
@@ -153,6 +173,7 @@ class SparseGram:
 
     matrix: spa.csc_matrix
     order: np.ndarray
+    symbolic: object = None
 
     @property
     def shape(self) -> tuple:
@@ -169,12 +190,13 @@ class SparseGram:
         if diagonal.min() <= 0.0:
             return None
         top = float(diagonal.max())
-        lu = ldl(self.matrix, RANK_TOL * top)
+        lu = ldl(self.matrix, RANK_TOL * top, self.symbolic)
         return None if lu is None else SparseReducedSystem(lu, self.order)
 
     def shifted(self, mu: float) -> SparseReducedSystem | None:
         """L D L' of S + mu I, or None when it fails (``_kkt.factor_shifted`` raises mu)."""
-        lu = ldl(spa.csc_matrix(self.matrix + mu * spa.eye(self.shape[0], format="csc")), 0.0)
+        shifted = spa.csc_matrix(self.matrix + mu * spa.eye(self.shape[0], format="csc"))
+        lu = ldl(shifted, 0.0, self.symbolic)
         return None if lu is None else SparseReducedSystem(lu, self.order, mu)
 
 
@@ -183,15 +205,23 @@ def sparse_gram(plan: SparseGramPlan, w: np.ndarray) -> SparseGram:
     keep = np.flatnonzero(w > 0.0)
     A_F = plan.A[:, keep]
     S = spa.csc_matrix(A_F @ spa.diags(w[keep]) @ A_F.T)
-    return SparseGram(S, plan.order)
+    return SparseGram(S, plan.order, plan.symbolic)
 
 
-def ldl(S: spa.csc_matrix, floor: float) -> spla.SuperLU | None:
-    """SuperLU factor of S with diagonal pivots, all above ``floor``, or None.
+def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
+    """L D L' of S with pivots all above ``floor`` (a ``.solve``), or None.
 
-    SuperLU takes an off-diagonal pivot only where the diagonal one is exactly
-    zero, and stops at an exactly zero column: both mean S is not definite.
+    By the compiled L D L' on the plan's analysis where it is built (CONT-050's
+    S, m = 2401: 3.8 ms with its upper triangle's extraction, SuperLU's LU
+    7.2 ms; AUG3DQP's 1.4 and 2.3 ms), else by SuperLU: it takes an off-diagonal pivot only where the diagonal one is
+    exactly zero, and stops at an exactly zero column: both mean S is not
+    definite.
     """
+    if symbolic is not None:
+        upper = spa.triu(S, format="csc")
+        upper.sort_indices()
+        factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
+        return factor if factor is not None and factor.smallest > floor else None
     try:
         lu = spla.splu(S, permc_spec="NATURAL", **SYMMETRIC)
     except RuntimeError:  # an exactly zero pivot column
@@ -206,7 +236,7 @@ def ldl(S: spa.csc_matrix, floor: float) -> spla.SuperLU | None:
 class SparseReducedSystem:
     """L D L' of S, or of S + shift I, rows in ``order`` (as ``_kkt.ReducedSystem``)."""
 
-    lu: spla.SuperLU
+    lu: object  # spla.SuperLU or _sparse_ldl.LDLFactor
     order: np.ndarray
     shift: float = 0.0
 

@@ -1,0 +1,149 @@
+"""The compiled sparse L D L' (``_sparse_ldl``) against dense solves, and its users."""
+
+import numpy as np
+import pytest
+import scipy.sparse as spa
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from qpsolvers_partition import _alm_system, _sparse_schur
+from qpsolvers_partition._alm_system import NewtonSystem
+from qpsolvers_partition._sparse_schur import SparseGram, sparse_gram, sparse_gram_plan
+
+_sparse_ldl = pytest.importorskip("qpsolvers_partition._sparse_ldl")
+
+
+def upper(M) -> spa.csc_matrix:
+    U = spa.triu(M, format="csc")
+    U.sort_indices()
+    return U
+
+
+def quasi_definite(seed: int, n: int, m: int, density: float):
+    """[[P + I, A'], [A, -I]] with a sparse P >= 0 and A."""
+    P = spa.random(n, n, density, random_state=seed)
+    P = P @ P.T + spa.eye(n)
+    A = spa.random(m, n, density, random_state=seed + 1)
+    return spa.csc_matrix(spa.bmat([[P, A.T], [A, -spa.eye(m)]]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 60),
+    m=st.integers(0, 40),
+    density=st.floats(0.0, 0.3),
+)
+def test_quasi_definite_solves_match_dense(seed, n, m, density):
+    K = quasi_definite(seed, n, m, density)
+    U = upper(K)
+    factor = _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(U.indptr, U.indices, U.data)
+    assert factor is not None
+    # Inertia of a quasi-definite matrix: n positive pivots, m negative.
+    assert factor.positive == n
+    b = np.random.default_rng(seed).standard_normal(n + m)
+    x = factor.solve(b)
+    expected = np.linalg.solve(K.toarray(), b)
+    assert np.abs(x - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_one_analysis_factors_every_free_set(seed):
+    """S = A_F diag(w) A_F' for any free set F, from the analysis of A A'."""
+    rng = np.random.default_rng(seed)
+    m, n = 80, 240
+    A = spa.random(m, n, 0.03, random_state=seed, format="csc")
+    pattern = upper(abs(A) @ abs(A).T + spa.eye(m))
+    symbolic = _sparse_ldl.SymbolicLDL(pattern.indptr, pattern.indices)
+    for _ in range(5):
+        w = rng.random(n) * (rng.random(n) < rng.uniform(0.1, 0.9))
+        S = spa.csc_matrix(A @ spa.diags(w) @ A.T + 1e-3 * spa.eye(m))
+        U = upper(S)
+        assert U.nnz < pattern.nnz  # a pattern strictly inside the analysed one
+        factor = symbolic.factor(U.indptr, U.indices, U.data)
+        assert factor is not None and factor.positive == m
+        # Pivots of a positive definite matrix are at least its smallest eigenvalue.
+        assert factor.smallest >= 1e-3 * (1.0 - 1e-9)
+        b = rng.standard_normal(m)
+        assert np.abs(S @ factor.solve(b) - b).max() <= 1e-10 * (1.0 + np.abs(b).max())
+
+
+def test_a_zero_pivot_gives_none():
+    K = spa.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))  # singular: second pivot 0
+    U = upper(K)
+    assert _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(U.indptr, U.indices, U.data) is None
+
+
+def test_a_pattern_outside_the_analysis_is_refused():
+    analysed = upper(spa.eye(3, format="csc"))
+    symbolic = _sparse_ldl.SymbolicLDL(analysed.indptr, analysed.indices)
+    full = spa.csc_matrix(np.array([[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="analysed pattern"):
+        symbolic.factor(*_triangle(upper(full)))
+    lower = spa.csc_matrix(np.tril(full.toarray()))  # entries below the diagonal
+    with pytest.raises(ValueError, match="analysed pattern"):
+        symbolic.factor(*_triangle(lower))
+    with pytest.raises(ValueError, match="analysed pattern"):
+        symbolic.factor(np.array([0, 1]), np.array([0]), np.array([1.0]))
+    factor = symbolic.factor(*_triangle(analysed))
+    with pytest.raises(ValueError, match="entries"):
+        factor.solve(np.ones(2))
+
+
+def _triangle(U):
+    return U.indptr, U.indices, U.data
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_newton_system_directions_as_with_superlu(seed, monkeypatch):
+    """The augmented Lagrangian's and the IPM's steps: same directions either way."""
+    rng = np.random.default_rng(seed)
+    n, m = 120, 50
+    P = spa.random(n, n, 0.03, random_state=seed)
+    P = spa.csc_matrix(P @ P.T)
+    A = spa.random(m, n, 0.05, random_state=seed + 7, format="csc")
+    extras = [np.concatenate([rng.uniform(0, 10, n), -rng.uniform(0.1, 10, m)]) for _ in range(4)]
+    rhs = rng.standard_normal(n + m)
+
+    def solves():
+        system = NewtonSystem(P, A)
+        out = []
+        for extra in extras:
+            assert system.factor(extra)
+            out.append(system.solve(rhs))
+        return out, system
+
+    compiled, system = solves()
+    assert system._symbolic is not None  # the kernel took the factorisations after the first
+    monkeypatch.setattr(_alm_system, "SymbolicLDL", None)
+    reference, system = solves()
+    assert system._symbolic is None
+    for a, b in zip(compiled, reference, strict=True):
+        assert np.abs(a - b).max() <= 1e-9 * (1.0 + np.abs(b).max())
+
+
+def test_sparse_schur_factors_with_the_kernel_as_with_superlu(monkeypatch):
+    """The dual iteration's sparse S (many rows): same steps, the same singular verdicts."""
+    from problems import staircase_rows
+
+    rng = np.random.default_rng(3)
+    A = staircase_rows(600, 602, rng)
+    w = rng.uniform(0.5, 2.0, A.shape[1])
+    # Rows 100 and 101 left with variable 101 alone: S has rank one less.
+    rank_lost = w.copy()
+    rank_lost[[100, 102, 103]] = 0.0
+    g = rng.standard_normal(A.shape[0])
+    steps = []
+    for kernel in (_sparse_schur.SymbolicLDL, None):
+        monkeypatch.setattr(_sparse_schur, "SymbolicLDL", kernel)
+        _sparse_schur._ORDERS.clear()
+        plan = sparse_gram_plan(A)
+        assert plan is not None and (plan.symbolic is None) == (kernel is None)
+        S = sparse_gram(plan, w)
+        system = S.factor()
+        steps.append(None if system is None else system.newton_step(g))
+        assert isinstance(S, SparseGram)
+        assert sparse_gram(plan, rank_lost).factor() is None
+    _sparse_schur._ORDERS.clear()
+    assert steps[0] is not None and steps[1] is not None
+    assert np.abs(steps[0] - steps[1]).max() <= 1e-9 * (1.0 + np.abs(steps[1]).max())
