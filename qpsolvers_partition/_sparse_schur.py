@@ -213,9 +213,9 @@ def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
 
     By the compiled L D L' on the plan's analysis where it is built (CONT-050's
     S, m = 2401: 3.8 ms with its upper triangle's extraction, SuperLU's LU
-    7.2 ms; AUG3DQP's 1.4 and 2.3 ms), else by SuperLU: it takes an off-diagonal pivot only where the diagonal one is
-    exactly zero, and stops at an exactly zero column: both mean S is not
-    definite.
+    7.2 ms; AUG3DQP's 1.4 and 2.3 ms), else by SuperLU: it takes an
+    off-diagonal pivot only where the diagonal one is exactly zero, and stops
+    at an exactly zero column: both mean S is not definite.
     """
     if symbolic is not None:
         upper = spa.triu(S, format="csc")
