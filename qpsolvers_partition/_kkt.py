@@ -484,8 +484,8 @@ def _refine(
     its own terms to ``rowwise_tol``; else None.
     """
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
-    best_normwise = np.inf
-    for _ in range(REFINE_STEPS):
+    best_normwise, history = np.inf, []
+    for step in range(REFINE_STEPS):
         residual = rhs - K @ sol
         error_rows = np.abs(residual)
         size = absK @ np.abs(sol) + np.abs(rhs)
@@ -497,13 +497,17 @@ def _refine(
         # seen), hence the 0.9 and the many steps.
         rowwise = float((error_rows / np.maximum(size, np.finfo(float).tiny)).max(initial=0.0))
         error = (normwise if normwise > REFINE_TOL else 0.0, rowwise)
-        if best_error[0] == 0.0 and error[1] > 0.9 * best_error[1]:
+        # (>=: rows solved exactly stay so, and TAME's polish ran its 50 steps.)
+        if best_error[0] == 0.0 and error[1] >= 0.9 * best_error[1]:
             break
         # Diverging: an L D L' without pivoting too unstable for this K
         # (CONT-200's polish, 50 steps to 1e103 in 0.7 s before the LU).
         if normwise > max(REFINE_TOL, DIVERGED * best_normwise):
             break
         best_normwise = min(best_normwise, normwise)
+        history.append(best_normwise)
+        if _out_of_reach(history, REFINE_STEPS - step - 1):
+            break
         if error < best_error:
             best, best_error = sol, error
         sol = sol + solve(residual)
@@ -512,6 +516,28 @@ def _refine(
     if best is None or best_error[0] > 0.0 or best_error[1] > rowwise_tol:
         return None
     return best
+
+
+# Steps over which refinement's rate of convergence is measured.
+RATE_STEPS = 5
+
+
+def _out_of_reach(history: list, steps_left: int) -> bool:
+    """Whether the normwise residual, at its rate over the last ``RATE_STEPS``, misses
+    ``REFINE_TOL`` within ``steps_left`` steps.
+
+    Refinement converges linearly, at the rate of the regularised inverse
+    on the system's smallest eigenvalues; on a singular, inconsistent
+    system it creeps towards the least-squares residual (QBANDM's and
+    QSCSD6's failed polishes: 4e-13 to 3e-14 in 50 steps, 12 ms each).
+    """
+    if len(history) <= RATE_STEPS or history[-1] <= REFINE_TOL:
+        return False
+    before = history[-1 - RATE_STEPS]
+    if history[-1] >= before:
+        return True
+    rate = (history[-1] / before) ** (1.0 / RATE_STEPS)
+    return np.log(REFINE_TOL / history[-1]) / np.log(rate) > steps_left
 
 
 def clip_to_box(x: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:

@@ -682,3 +682,41 @@ def test_refinement_stops_once_it_diverges():
     start = np.ones(5) + 1e-10
     assert _kkt._refine(K, abs(K), unstable, np.ones(5), start) is None
     assert len(calls) < 10 < _kkt.REFINE_STEPS
+
+
+def test_refinement_stops_when_rows_are_met_exactly():
+    from qpsolvers_partition import _kkt
+
+    K = spa.identity(4, format="csc")
+    calls = []
+
+    def exact(residual):
+        calls.append(1)
+        return residual.copy()
+
+    sol = _kkt._refine(K, abs(K), exact, np.arange(1.0, 5.0), np.zeros(4))
+    assert sol is not None and np.array_equal(sol, np.arange(1.0, 5.0))
+    assert len(calls) <= 2  # one step to the exact answer, none wasted after it
+
+
+def test_refinement_stops_when_its_rate_cannot_reach_the_tolerance():
+    from qpsolvers_partition import _kkt
+
+    K = spa.identity(3, format="csc")
+    calls = []
+
+    def slow(residual):  # removes 5% of the error a step: 1e-12 needs 400 steps
+        calls.append(1)
+        return 0.05 * residual
+
+    start = np.ones(3) - 1e-12
+    assert _kkt._refine(K, abs(K), slow, np.ones(3), start) is None
+    assert len(calls) <= _kkt.RATE_STEPS + 1 < _kkt.REFINE_STEPS
+
+    calls.clear()
+
+    def fast(residual):  # halves the error a step: the tolerance in 7 steps
+        calls.append(1)
+        return 0.5 * residual
+
+    assert _kkt._refine(K, abs(K), fast, np.ones(3), start) is not None
