@@ -29,6 +29,21 @@ from libc.math cimport INFINITY
 import numpy as np
 
 
+def _checked_pattern(indptr, indices, n: int, dtype):
+    """indptr and indices as contiguous ``dtype`` arrays, after the checks that
+    keep every read and write in bounds: indptr from 0, non-decreasing, within
+    indices; every index in [0, n)."""
+    indptr, indices = np.asarray(indptr), np.asarray(indices)
+    if indptr.ndim != 1 or indices.ndim != 1 or indptr.shape[0] != n + 1:
+        raise ValueError("the upper triangle does not match the analysed pattern")
+    if indptr[0] != 0 or (np.diff(indptr) < 0).any() or indptr[n] > indices.shape[0]:
+        raise ValueError("indptr must rise from 0 to at most the number of indices")
+    used = indices[: indptr[n]]
+    if used.size and (used.min() < 0 or used.max() >= n):
+        raise ValueError(f"indices must lie in [0, {n})")
+    return np.ascontiguousarray(indptr, dtype=dtype), np.ascontiguousarray(used, dtype=dtype)
+
+
 cdef class SymbolicLDL:
     """The elimination tree and column counts of L for an upper triangle's pattern.
 
@@ -40,9 +55,12 @@ cdef class SymbolicLDL:
     cdef Py_ssize_t[::1] parent, Lp
 
     def __init__(self, indptr, indices):
-        cdef Py_ssize_t n = indptr.shape[0] - 1, j, p, i
-        cdef Py_ssize_t[::1] Ap = np.ascontiguousarray(indptr, dtype=np.intp)
-        cdef Py_ssize_t[::1] Ai = np.ascontiguousarray(indices, dtype=np.intp)
+        cdef Py_ssize_t n = np.asarray(indptr).shape[0] - 1, j, p, i
+        if n < 0:
+            raise ValueError("indptr must have n + 1 entries")
+        checked = _checked_pattern(indptr, indices, n, np.intp)
+        cdef Py_ssize_t[::1] Ap = checked[0]
+        cdef Py_ssize_t[::1] Ai = checked[1]
         self.n = n
         self.parent = np.full(n, -1, dtype=np.intp)
         counts = np.zeros(n, dtype=np.intp)
@@ -67,16 +85,18 @@ cdef class SymbolicLDL:
         """Entries reserved for L below the diagonal."""
         return int(self.Lp[self.n])
 
-    def factor(self, indptr, indices, const double[::1] data):
+    def factor(self, indptr, indices, data):
         """L D L' of the matrix of this upper triangle, or None at a zero pivot.
 
-        The triangle is CSC with sorted columns; its pattern must lie inside
-        the analysed one.
+        The triangle is CSC; its pattern must lie inside the analysed one
+        (ValueError otherwise); duplicate entries are summed.
         """
-        cdef const int[::1] Ap = np.ascontiguousarray(indptr, dtype=np.intc)
-        cdef const int[::1] Ai = np.ascontiguousarray(indices, dtype=np.intc)
-        if Ap.shape[0] != self.n + 1 or Ai.shape[0] < Ap[self.n] or data.shape[0] < Ap[self.n]:
-            raise ValueError("the upper triangle does not match the analysed pattern")
+        checked = _checked_pattern(indptr, indices, self.n, np.intc)
+        cdef const int[::1] Ap = checked[0]
+        cdef const int[::1] Ai = checked[1]
+        cdef const double[::1] Ax = np.ascontiguousarray(data, dtype=np.double)
+        if Ax.shape[0] < Ap[self.n]:
+            raise ValueError("data has fewer entries than indices")
         cdef LDLFactor out = LDLFactor.__new__(LDLFactor)
         out.n, out.Lp = self.n, self.Lp
         out.Li = np.empty(self.Lp[self.n], dtype=np.intp)
@@ -89,7 +109,7 @@ cdef class SymbolicLDL:
         cdef double[::1] values = np.zeros(self.n, dtype=np.double)
         cdef int status
         with nogil:
-            status = self._factor(Ap, Ai, data, out, flags, stack, values)
+            status = self._factor(Ap, Ai, Ax, out, flags, stack, values)
         if status < 0:
             raise ValueError("the upper triangle does not match the analysed pattern")
         return out if status == 1 else None
@@ -120,17 +140,22 @@ cdef class SymbolicLDL:
             for p in range(Ap[k], Ap[k + 1]):
                 i = Ai[p]
                 if i == k:
-                    d = Ax[p]
+                    d += Ax[p]
                     continue
-                if i < 0 or i > k:
+                if i > k:
                     return -1
-                values[i] = Ax[p]
+                values[i] += Ax[p]
                 depth = 0
                 while i != -1 and i < k and flags[i] != k:
                     flags[i] = k
                     stack[n + depth] = i
                     depth += 1
                     i = self.parent[i]
+                # Inside the analysed pattern, k is an ancestor of every
+                # entry's row: a walk that passes k or leaves the tree
+                # would give a wrong factor.
+                if i != k and (i == -1 or flags[i] != k):
+                    return -1
                 while depth > 0:
                     depth -= 1
                     stack[top] = stack[n + depth]
@@ -170,9 +195,9 @@ cdef class LDLFactor:
     cdef public Py_ssize_t positive
     cdef public double smallest
 
-    def solve(self, const double[::1] b):
+    def solve(self, b):
         """(L D L')^-1 b."""
-        x = np.array(b, dtype=np.double)
+        x = np.array(b, dtype=np.double).ravel()
         cdef double[::1] xv = x
         if xv.shape[0] != self.n:
             raise ValueError(f"b has {xv.shape[0]} entries, the matrix {self.n} rows")

@@ -102,9 +102,19 @@ def _symbolic_gram(A: spa.csc_matrix):
     """The analysis of A A' (every S = A_F diag(w) A_F' has its pattern inside it)."""
     if SymbolicLDL is None:
         return None
-    pattern = spa.triu(abs(A) @ abs(A).T + spa.eye(A.shape[0]), format="csc")
+    pattern = spa.triu(_structure(A) @ _structure(A).T + spa.eye(A.shape[0]), format="csc")
     pattern.sort_indices()
     return SymbolicLDL(pattern.indptr, pattern.indices)
+
+
+def _structure(A: spa.csc_matrix) -> spa.csc_matrix:
+    """A's stored pattern with ones as values: its products keep every entry.
+
+    abs(A) @ abs(A).T drops what a stored zero (or an underflow) makes 0,
+    while the cache keys on the stored pattern, which a later A with the
+    same pattern and other values fills (a review's reproducer).
+    """
+    return spa.csc_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape)
 
 
 # A column in more than this fraction of the rows is dense; at most this
@@ -153,8 +163,7 @@ def _gram_order(A: spa.csc_matrix) -> np.ndarray | None:
     m = A.shape[0]
     if gram_dense_by_a_column(A):
         return None
-    pattern = abs(A) @ abs(A).T
-    pattern = spa.csc_matrix(pattern, dtype=float)
+    pattern = spa.csc_matrix(_structure(A) @ _structure(A).T)
     pattern.data[:] = 1.0
     # A dominant diagonal: the symbolic factorisation pivots on it.
     pattern = spa.csc_matrix(pattern + m * spa.eye(m))
@@ -219,9 +228,12 @@ def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
     """
     if symbolic is not None:
         upper = spa.triu(S, format="csc")
-        upper.sort_indices()
-        factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
-        return factor if factor is not None and factor.smallest > floor else None
+        try:
+            factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
+        except ValueError:  # outside the analysed pattern (a bug): SuperLU's factor then
+            factor = False
+        if factor is not False:
+            return factor if factor is not None and factor.smallest > floor else None
     try:
         lu = spla.splu(S, permc_spec="NATURAL", **SYMMETRIC)
     except RuntimeError:  # an exactly zero pivot column

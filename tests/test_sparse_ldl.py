@@ -94,6 +94,73 @@ def _triangle(U):
     return U.indptr, U.indices, U.data
 
 
+def test_an_entry_whose_row_is_not_below_it_in_the_tree_is_refused():
+    """A review's reproducer: (0, 1) is not analysed, and its walk up the tree
+    misses column 1, which the factor would silently get wrong (residual 0.25)."""
+    symbolic = _sparse_ldl.SymbolicLDL(np.array([0, 1, 2, 4, 7]), np.array([0, 1, 0, 2, 0, 2, 3]))
+    indptr, indices = np.array([0, 1, 3, 4, 6]), np.array([0, 0, 1, 2, 0, 3])
+    with pytest.raises(ValueError, match="analysed pattern"):
+        symbolic.factor(indptr, indices, np.array([4.0, 1.0, 4.0, 4.0, 1.0, 4.0]))
+
+
+@pytest.mark.parametrize(
+    "indptr, indices, message",
+    [
+        ([0, 1, 10**9, 4], [0, 0, 1, 2], "indptr"),  # beyond the indices: reads out of bounds
+        ([0, 2, 1, 3], [0, 0, 1], "indptr"),  # not monotone
+        ([1, 2, 3, 4], [0, 1, 2, 3], "indptr"),  # not from 0
+        ([0, 1, 2, 3], [0, 1, 2**32 + 2], "indices"),  # wraps to 2 as a C int
+        ([0, 1, 2, 3], [0, -1, 2], "indices"),
+    ],
+)
+def test_malformed_triangles_are_refused_before_the_kernel_reads_them(indptr, indices, message):
+    dense = upper(spa.csc_matrix(np.full((3, 3), 1.0) + 3.0 * np.eye(3)))
+    symbolic = _sparse_ldl.SymbolicLDL(dense.indptr, dense.indices)
+    data = np.ones(max(len(indices), 4))
+    with pytest.raises(ValueError, match=message):
+        symbolic.factor(np.array(indptr), np.array(indices, dtype=np.int64), data)
+    with pytest.raises(ValueError, match=message):
+        _sparse_ldl.SymbolicLDL(np.array(indptr), np.array(indices, dtype=np.int64))
+
+
+def test_duplicate_entries_are_summed():
+    # (0, 2) stored twice, and the diagonal of column 1: scipy's convention, the sum.
+    indptr, indices = np.array([0, 1, 3, 6]), np.array([0, 1, 1, 0, 0, 2])
+    data = np.array([4.0, 2.0, 2.0, 0.5, 0.5, 4.0])
+    symbolic = _sparse_ldl.SymbolicLDL(indptr, indices)
+    factor = symbolic.factor(indptr, indices, data)
+    K = np.array([[4.0, 0.0, 1.0], [0.0, 4.0, 0.0], [1.0, 0.0, 4.0]])
+    b = np.array([1.0, 2.0, 3.0])
+    assert np.abs(K @ factor.solve(b) - b).max() <= 1e-15
+
+
+def test_a_cached_analysis_covers_an_a_with_the_same_stored_pattern(monkeypatch):
+    """The plan's cache keys on A's stored pattern: an A whose stored zeros made
+    products vanish must not leave an analysis too small for the next A."""
+    rng = np.random.default_rng(0)
+    m = 600
+    rows = np.concatenate([np.arange(m - 1), np.arange(1, m), rng.integers(0, m, 80)])
+    cols = np.concatenate([np.arange(m - 1), np.arange(m - 1), m - 1 + np.arange(80) // 2])
+    full = spa.csc_matrix((rng.uniform(0.5, 2.0, rows.size), (rows, cols)), shape=(m, m + 39))
+    full.sort_indices()
+    zeros = full.copy()
+    zeros.data[rng.choice(zeros.nnz, 60, replace=False)] = 0.0
+    _sparse_schur._ORDERS.clear()
+    try:
+        first = sparse_gram_plan(zeros)
+        second = sparse_gram_plan(full)
+        assert first is not None and second.symbolic is first.symbolic  # the cached analysis
+        w = rng.uniform(0.5, 2.0, full.shape[1])
+        g = rng.standard_normal(m)
+        # The kernel itself, not SuperLU's fallback, must take it.
+        monkeypatch.setattr(spa.linalg, "splu", None)
+        step = sparse_gram(second, w).factor().newton_step(g)
+        S = full @ spa.diags(w) @ full.T
+        assert np.abs(S @ step - g).max() <= 1e-12 * np.abs(g).max()
+    finally:
+        _sparse_schur._ORDERS.clear()
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_newton_system_directions_as_with_superlu(seed, monkeypatch):
     """The augmented Lagrangian's and the IPM's steps: same directions either way."""
