@@ -95,6 +95,9 @@ RANK_DEFICIT_MAX = 100
 # definite path only (``solve_dual``'s ``cross_over``).
 STALL_STEPS = 3
 STALLS = 6
+# Steps without halving the residual after which ``solve_dual``'s ``crawl``
+# ends the iteration as stalled (a non-diagonal P: see ``partition_``).
+CRAWL_STEPS = 20
 # A max_iter below this is the caller's budget (real-time frames): no exact
 # solves after it, and no last resort (``partition_``). The smallest default.
 BUDGET_MIN_ITER = 200
@@ -447,6 +450,7 @@ def solve_dual(
     rank_exit: bool = False,
     cross_over: bool = False,
     exact_steps: bool = True,
+    crawl: bool = False,
 ) -> Result:
     """Run the globalised partitioning iteration on a validated QP.
 
@@ -468,6 +472,10 @@ def solve_dual(
     to 5,932, 0.5 -> 8-11 s).
 
     ``exact_steps`` is the line search's ``exact`` (see :func:`_line_search`).
+
+    With ``crawl``, ``CRAWL_STEPS`` steps in a row that do not halve the
+    residual end the iteration as ``stalled``, its last exact solves
+    (polish, crossover) included, so that the caller's last resort runs.
     """
     lean = None
     if _newton.compiled(qp) and not settings.verbose:
@@ -542,6 +550,8 @@ def solve_dual(
     previous = None
     stalls, stalled = 0, 0
     allowed_stalls = STALLS if cross_over else 1
+    # The smallest residual since it last halved, and the step it was reached at.
+    crawl_best = (np.inf, 0)
     # The factor of the last Newton step and the free set it was built for.
     reduced, factored = None, None
     # Whether the last step was a unit Newton step that kept the free set, and
@@ -569,6 +579,10 @@ def solve_dual(
             return _result("optimal", dual, it, k, safeguards, residual=res)
         # After the convergence test: a converged iterate is returned.
         _deadline.check()
+        if res < 0.5 * crawl_best[0]:
+            crawl_best = (res, k)
+        elif crawl and k - crawl_best[1] >= CRAWL_STEPS:
+            break
         if on_one_piece and not np.array_equal(free, polished_free):
             # Newton's unit step is exact on one quadratic piece: a residual
             # left is rounding, as where the kernel stops (ROUNDING_ON_ONE_PIECE).

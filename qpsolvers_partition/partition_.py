@@ -301,7 +301,13 @@ def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Resul
     ``wide_curvature_problem``), the rerun solved 19, the interior point
     method 1 and the augmented Lagrangian none.
     """
-    result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True)
+    # A non-diagonal P: a dual step solves an inner box QP, and on an
+    # ill-conditioned P the steps can crawl (a review's sparse P with
+    # cond 4e10, n = 1293, 306 rows: 3879 steps, 543 s; the interior point
+    # method 2.6 s, Clarabel 1.4 s): CRAWL_STEPS without halving the residual
+    # hand it to the last resort.
+    crawl = qp.diag is None
+    result = solve_dual(qp, options, seed, rank_exit=seed is None, cross_over=True, crawl=crawl)
     rank_lost = result.status == RANK_DEFICIENT
     if not (rank_lost or _needs_last_resort(result, options)):
         return result

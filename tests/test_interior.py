@@ -71,6 +71,42 @@ def test_wide_curvature_problem_solved_after_the_dual_iteration():
         assert np.abs(sol.x - peer.x).max() <= 1e-9 * max(1.0, np.abs(peer.x).max())
 
 
+def ill_scaled_sparse_problem(seed: int, n: int = 60, m: int = 20) -> qpsolvers.Problem:
+    """A sparse non-diagonal definite P scaled by 10^U(-2, 2) on both sides, sparse rows, a box."""
+    rng = np.random.default_rng(seed)
+    B = spa.random(n, n, 3.0 / n, random_state=seed, data_rvs=rng.standard_normal)
+    d = spa.diags(10.0 ** rng.uniform(-2, 2, n))
+    P = spa.csc_matrix(d @ (B.T @ B + spa.diags(10.0 ** rng.uniform(-3, 0, n))) @ d)
+    A = spa.random(m, n, 4.0 / n, seed + 1, data_rvs=rng.standard_normal, format="csc")
+    x0 = rng.uniform(-1, 1, n)
+    lb, ub = x0 - rng.uniform(0, 1, n), x0 + rng.uniform(0, 1, n)
+    q = rng.standard_normal(n) * 10.0 ** rng.uniform(-1, 2)
+    return qpsolvers.Problem(P, q, A=A, b=A @ x0, lb=lb, ub=ub)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_crawling_dual_iteration_hands_over_to_the_interior_point_method(seed, monkeypatch):
+    """An ill-scaled non-diagonal P: the dual steps (each an inner box QP) crawl.
+
+    Found by a review: a sparse P with condition 4e10 (n = 1293, 306 rows)
+    took 3879 dual steps and 543 s; after CRAWL_STEPS steps without halving
+    the residual the last resort's interior point method finishes (4.3 s).
+    """
+    from qpsolvers_partition import _active_set
+
+    problem = ill_scaled_sparse_problem(seed)
+    sol = solve(problem)
+    assert sol.found and "interior_point" in sol.extras["safeguards"]
+    assert qpsolvers_kkt_rel(sol) <= 1e-9
+    _assert_matches_peer(problem, sol)
+    guard = _active_set.CRAWL_STEPS
+    monkeypatch.setattr(_active_set, "CRAWL_STEPS", 10**9)
+    crawled = solve(problem)
+    assert crawled.found and "interior_point" not in crawled.extras["safeguards"]
+    assert crawled.extras["iterations"] >= 3 * guard  # 74-123 steps
+    assert abs(crawled.obj - sol.obj) <= 1e-9 * max(1.0, abs(sol.obj))
+
+
 @pytest.mark.parametrize("compiled", [False, True])
 def test_degenerate_vertex_with_dependent_rows_solves(compiled, monkeypatch):
     # Found by the stress profile in session 16 (a strict xfail until 17):
