@@ -77,7 +77,8 @@ def ill_scaled_sparse_problem(seed: int, n: int = 60, m: int = 20) -> qpsolvers.
     B = spa.random(n, n, 3.0 / n, random_state=seed, data_rvs=rng.standard_normal)
     d = spa.diags(10.0 ** rng.uniform(-2, 2, n))
     P = spa.csc_matrix(d @ (B.T @ B + spa.diags(10.0 ** rng.uniform(-3, 0, n))) @ d)
-    A = spa.random(m, n, 4.0 / n, seed + 1, data_rvs=rng.standard_normal, format="csc")
+    normal = rng.standard_normal
+    A = spa.csc_matrix(spa.random(m, n, 4.0 / n, random_state=seed + 1, data_rvs=normal))
     x0 = rng.uniform(-1, 1, n)
     lb, ub = x0 - rng.uniform(0, 1, n), x0 + rng.uniform(0, 1, n)
     q = rng.standard_normal(n) * 10.0 ** rng.uniform(-1, 2)
