@@ -537,6 +537,8 @@ def _out_of_reach(history: list, steps_left: int) -> bool:
     if history[-1] >= before:
         return True
     rate = (history[-1] / before) ** (1.0 / RATE_STEPS)
+    if rate >= 1.0:  # a fall too small to survive the root
+        return True
     return np.log(REFINE_TOL / history[-1]) / np.log(rate) > steps_left
 
 
