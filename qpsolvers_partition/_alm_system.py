@@ -215,7 +215,9 @@ class NewtonSystem:
             counts = np.bincount(columns[upper], minlength=order.size)
             indptr = np.concatenate([[0], np.cumsum(counts)])
             self._upper_pattern = (indptr, reordered.indices[upper])
-            self._symbolic = SymbolicLDL(*self._upper_pattern)
+            symbolic = SymbolicLDL(*self._upper_pattern)
+            # A factor with long columns: SuperLU's supernodes are the faster.
+            self._symbolic = symbolic if symbolic.pays else None
 
 
 def outer_indices(M) -> np.ndarray:

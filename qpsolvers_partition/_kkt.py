@@ -518,8 +518,12 @@ def _refine(
     return best
 
 
-# Steps over which refinement's rate of convergence is measured.
+# Steps over which refinement's rate of convergence is measured, and the
+# residual (times REFINE_TOL) down to which the rate is judged: nearer, a
+# plateau or a swing can still end below it (a review's fuzz: 1.1e-14 for 8
+# steps, then 9.6e-15).
 RATE_STEPS = 5
+RATE_ABOVE = 10.0
 
 
 def _out_of_reach(history: list, steps_left: int) -> bool:
@@ -531,7 +535,7 @@ def _out_of_reach(history: list, steps_left: int) -> bool:
     system it creeps towards the least-squares residual (QBANDM's and
     QSCSD6's failed polishes: 4e-13 to 3e-14 in 50 steps, 12 ms each).
     """
-    if len(history) <= RATE_STEPS or history[-1] <= REFINE_TOL:
+    if len(history) <= RATE_STEPS or history[-1] <= RATE_ABOVE * REFINE_TOL:
         return False
     before = history[-1 - RATE_STEPS]
     if history[-1] >= before:

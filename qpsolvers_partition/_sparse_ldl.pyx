@@ -28,6 +28,14 @@ from libc.math cimport INFINITY
 
 import numpy as np
 
+# The flop-weighted mean column count of L (flops / nnz(L)) above which
+# SuperLU's supernodal LU is the faster, measured against this kernel on one
+# core: QSCSD8 19 (kernel 0.19x SuperLU's time), QGROW22 22 (0.32x), STCQP2
+# 200 (0.86x), CONT-200's Schur complement 211 (1.0x); a review's random
+# sparse KKT matrices psd_2025 581 (1.83x), lp_like_4079 630 (1.77x),
+# psd_2196 807 (2.0x), spd_1136 826 (1.54x).
+DENSE_COLUMNS = 300.0
+
 
 def _checked_pattern(indptr, indices, n: int, dtype):
     """indptr and indices as contiguous ``dtype`` arrays, after the checks that
@@ -84,6 +92,17 @@ cdef class SymbolicLDL:
     def nnz(self) -> int:
         """Entries reserved for L below the diagonal."""
         return int(self.Lp[self.n])
+
+    @property
+    def flops(self) -> float:
+        """sum_j |L_j|^2 over the columns of L: the factorisation's arithmetic."""
+        counts = np.diff(np.asarray(self.Lp)).astype(float)
+        return float(counts @ counts)
+
+    @property
+    def pays(self) -> bool:
+        """Whether this kernel beats SuperLU here (``DENSE_COLUMNS``)."""
+        return self.flops <= DENSE_COLUMNS * max(self.nnz, 1)
 
     def factor(self, indptr, indices, data):
         """L D L' of the matrix of this upper triangle, or None at a zero pivot.

@@ -104,7 +104,8 @@ def _symbolic_gram(A: spa.csc_matrix):
         return None
     pattern = spa.triu(_structure(A) @ _structure(A).T + spa.eye(A.shape[0]), format="csc")
     pattern.sort_indices()
-    return SymbolicLDL(pattern.indptr, pattern.indices)
+    symbolic = SymbolicLDL(pattern.indptr, pattern.indices)
+    return symbolic if symbolic.pays else None  # else SuperLU's supernodes
 
 
 def _structure(A: spa.csc_matrix) -> spa.csc_matrix:

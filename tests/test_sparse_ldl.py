@@ -214,3 +214,18 @@ def test_sparse_schur_factors_with_the_kernel_as_with_superlu(monkeypatch):
     _sparse_schur._ORDERS.clear()
     assert steps[0] is not None and steps[1] is not None
     assert np.abs(steps[0] - steps[1]).max() <= 1e-9 * (1.0 + np.abs(steps[1]).max())
+
+
+def test_long_columns_are_left_to_superlu():
+    """The up-looking kernel has no supernodes: past DENSE_COLUMNS (flops per
+    entry of L) SuperLU's supernodal LU is the faster (a review: 2x on random
+    sparse KKT matrices with 500k-900k entries in L)."""
+    banded = upper(spa.diags([1.0, 4.0, 1.0], [-1, 0, 1], shape=(200, 200), format="csc"))
+    assert _sparse_ldl.SymbolicLDL(banded.indptr, banded.indices).pays
+    dense = upper(spa.csc_matrix(np.ones((700, 700)) + 700.0 * np.eye(700)))
+    symbolic = _sparse_ldl.SymbolicLDL(dense.indptr, dense.indices)
+    assert symbolic.flops > _sparse_ldl.DENSE_COLUMNS * symbolic.nnz and not symbolic.pays
+    P = spa.csc_matrix(np.ones((600, 600)) + 600.0 * np.eye(600))  # flops / nnz(L) ~ 400
+    system = NewtonSystem(P, spa.csc_matrix(np.ones((1, 600))))
+    assert system.factor(np.ones(601))
+    assert system._symbolic is None  # SuperLU factors it
