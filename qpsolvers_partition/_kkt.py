@@ -537,11 +537,8 @@ def _out_of_reach(history: list, steps_left: int) -> bool:
     """
     if len(history) <= RATE_STEPS or history[-1] <= RATE_ABOVE * REFINE_TOL:
         return False
-    before = history[-1 - RATE_STEPS]
-    if history[-1] >= before:
-        return True
-    rate = (history[-1] / before) ** (1.0 / RATE_STEPS)
-    if rate >= 1.0:  # a fall too small to survive the root
+    rate = (history[-1] / history[-1 - RATE_STEPS]) ** (1.0 / RATE_STEPS)
+    if rate >= 1.0:  # no fall, or one too small to survive the root
         return True
     return np.log(REFINE_TOL / history[-1]) / np.log(rate) > steps_left
 

@@ -21,7 +21,7 @@ ancestors in the analysed tree (an entry L(j, i) puts j on i's path to the
 root), so walking the analysed tree finds every nonzero of a row, in an
 order in which each column is complete before it is used; the entries
 found in excess are zeros. Columns of L then end before their reserved
-space does (``next_free``).
+space does (``LDLFactor.ends``).
 """
 
 from libc.math cimport INFINITY

@@ -231,9 +231,9 @@ def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
         upper = spa.triu(S, format="csc")
         try:
             factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
-        except ValueError:  # outside the analysed pattern (a bug): SuperLU's factor then
-            factor = False
-        if factor is not False:
+        except ValueError:  # outside the analysed pattern (a bug): SuperLU's factor below
+            pass
+        else:
             return factor if factor is not None and factor.smallest > floor else None
     try:
         lu = spla.splu(S, permc_spec="NATURAL", **SYMMETRIC)
