@@ -49,7 +49,7 @@ from ._box import Partition
 from ._crossover import crossover
 from ._interior_system import newton_system
 from ._kkt import cholesky, cholesky_solve
-from ._polish import candidate_partitions, polish
+from ._polish import candidate_partitions, polish, polish_preconditioned
 from ._proximal import _farkas, recession_direction
 from ._residuals import partition_residual
 
@@ -86,6 +86,11 @@ FARKAS_MAX_FREE = 2000
 FARKAS_SHIFT = 1e-14
 # Entries of a diverging x, relative to its largest, taken as noise in its ray.
 RAY_NOISE = 1e-8
+# Weight of a fixed variable in the polish's factorisation (``_partition_inverse``),
+# relative to the largest curvature, as 1 / REGULARISATION is.
+FIXED_WEIGHT = 1.0
+# A polish's residual above tol up to which it is retried that way.
+NEAR_MISS = 1e-6
 # The closest iterate's residual below which a crossover is tried from it.
 CROSSOVER_BELOW = 1e-4
 
@@ -207,7 +212,7 @@ def _identify(s: _Scaled, system, reg: float, point: _Point, qp, settings: Setti
                 if key not in tried:
                     tried.add(key)
                     x, y = D * point.x, E * point.y
-                    found, res = _polished(qp, x, y, part, settings.tol)
+                    found, res = _polished(qp, x, y, part, settings.tol, s, system, reg)
                     if res < closest[0]:
                         closest = (res, (x, y, part))
                     if found is not None and (accepted is None or found[0] < accepted[0]):
@@ -285,18 +290,60 @@ def _dense(qp):
     return dataclasses.replace(qp, P=P, A=A)
 
 
-def _polished(qp, x: np.ndarray, y: np.ndarray, part: Partition, tol: float):
-    """((residual, x, y, partition) of the best polish within tol or None, iterate's residual)."""
+def _polished(qp, x: np.ndarray, y: np.ndarray, part: Partition, tol: float, s, system, reg):
+    """((residual, x, y, partition) of the best polish within tol or None, iterate's residual).
+
+    Each candidate partition is polished by :func:`polish` (a factorisation
+    of its own KKT matrix) and, where that misses tol by less than
+    ``NEAR_MISS``, again by refinement on the Newton system factored with
+    the partition's weights (``_partition_inverse``), which gets closer
+    where the fresh factor rounds worse (cond(P) = 1e16:
+    ``wide_curvature_problem(32)``, 4e-12 against 2e-16). A polish that
+    leaves the box or does not converge is not retried: in the Maros and
+    wide-curvature problems the retry never found those (13 of 13).
+    """
     res = partition_residual(qp, x, y, part)
     found = None
     for candidate in candidate_partitions(qp, x, part, True, res):
-        solved = polish(qp, x, candidate, y)
-        if solved is None:
-            continue
-        pres = partition_residual(qp, *solved, candidate)
-        if pres <= tol and (found is None or pres < found[0]):
-            found = (pres, *solved, candidate)
+        best = None
+        for solve in (polish, _preconditioned(s, system, reg)):
+            solved = solve(qp, x, candidate, y)
+            pres = np.inf if solved is None else partition_residual(qp, *solved, candidate)
+            if pres <= tol:
+                best = (pres, *solved, candidate)
+            if pres <= tol or pres > NEAR_MISS:
+                break
+        if best is not None and (found is None or best[0] < found[0]):
+            found = best
+            if best[0] <= EXACT:  # the other candidates cannot do better than rounding
+                break
     return found, res
+
+
+def _preconditioned(s: _Scaled, system, reg: float):
+    """:func:`polish_preconditioned` on the Newton system refactored for the partition."""
+
+    def solve(qp, x: np.ndarray, part: Partition, y: np.ndarray):
+        inverse = _partition_inverse(s, system, reg, part)
+        return None if inverse is None else polish_preconditioned(qp, x, part, y, inverse)
+
+    return solve
+
+
+def _partition_inverse(s: _Scaled, system, reg: float, part: Partition):
+    """r -> K^-1 r for the original problem's KKT matrix on ``part``, roughly, or None.
+
+    The Newton system factored with weight ``reg`` on the free variables and
+    ``FIXED_WEIGHT`` on the fixed ones, which leave it: the partition's
+    matrix regularised by ``reg``, in the scaled variables (hence the
+    scaling of r and of the answer by D and E). The next step factors the
+    system again with its own weights.
+    """
+    weights = np.where(part.free, 0.0, FIXED_WEIGHT * reg / REGULARISATION**2)
+    if not _factor(s, system, reg, weights):
+        return None
+    scale = np.concatenate([s.D, s.E])
+    return lambda r: scale * system.solve(scale * r)
 
 
 def _partition(s: _Scaled, p: _Point, pinned: np.ndarray) -> Partition:

@@ -276,7 +276,7 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
         solve = _schur_solver(H_FF, A_F)
         if solve is not None:
             K = _DiagonalAugmented(H_FF, A_F)
-            sol = _refine(K, K.absolute(), solve, rhs, solve(rhs), rowwise_tol=ROWWISE_TOL)
+            sol = refine(K, K.absolute(), solve, rhs, solve(rhs), rowwise_tol=ROWWISE_TOL)
             if sol is not None:
                 return sol[:k], sol[k:]
     if sparse:
@@ -295,7 +295,7 @@ def solve_augmented(H_FF, A_F, top: np.ndarray, bottom: np.ndarray):
             # |y| = 4e4 beside a P of 1e-3 left A x = b 3x above its 1e-12
             # tolerance). Refinement with the same factor brings each row to
             # its own rounding level.
-            refined = _refine(K, abs(K) if sparse else np.abs(K), solve, rhs, sol)
+            refined = refine(K, abs(K) if sparse else np.abs(K), solve, rhs, sol)
             if refined is not None:
                 sol = refined
             return sol[:k], sol[k:]
@@ -418,7 +418,7 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
         if schur:
             solvers = itertools.chain(_sparse_schur_solvers(H_FF + eps, A_F, eps), solvers)
         for solve, rowwise_tol in solvers:
-            best = _refine(K, absK, solve, rhs, start, rowwise_tol)
+            best = refine(K, absK, solve, rhs, start, rowwise_tol)
             if best is not None:
                 return best[:k], best[k:]
     return None
@@ -475,7 +475,7 @@ def _sparse_schur_solvers(h: np.ndarray, A_F, c: float):
     yield solve, ROWWISE_TOL
 
 
-def _refine(
+def refine(
     K, absK, solve, rhs: np.ndarray, start: np.ndarray, rowwise_tol: float = np.inf
 ) -> np.ndarray | None:
     """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1.

@@ -20,6 +20,7 @@ from ._kkt import (
     SPARSE_MIN_ROWS,
     clip_to_box,
     partition_system,
+    refine,
     refined_solve,
     solve_augmented,
     weighted_gram,
@@ -47,6 +48,80 @@ def polish(
         return None
     x = clip_to_box(solved[0], qp.lb, qp.ub)
     return None if x is None else (x, solved[1])
+
+
+def polish_preconditioned(
+    qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, approximate_inverse
+) -> tuple | None:
+    """:func:`polish` by iterative refinement from (x, y), without a factorisation of its own.
+
+    ``approximate_inverse`` maps a residual of the whole KKT system (n + m,
+    zero on the fixed variables) to a correction; the interior point
+    method's factorisation with the partition's weights is one (a
+    factorisation in an order and analysis it already has, where
+    :func:`polish` factors the partition's matrix afresh: QGROW22, two LUs
+    of 10 ms against one L D L' of 0.7 ms). The answer passes the same
+    refinement test as :func:`polish`'s and must lie in the box; None
+    otherwise, and the caller falls back on :func:`polish`.
+    """
+    free = part.free
+    index = np.flatnonzero(free)
+    k, n = index.size, qp.n
+    if k == 0:
+        return None
+    x = x.copy()
+    x[~free] = np.where(part.lower, qp.lb, qp.ub)[~free]
+    K = _PartitionMatrix(qp.diag, qp.P, qp.A, index, n)
+    top, bottom = K.right_hand_side(qp.q, qp.b, np.where(free, 0.0, x))
+
+    def solve(r: np.ndarray) -> np.ndarray:
+        full = np.zeros(n + r.size - k)
+        full[index], full[n:] = r[:k], r[k:]
+        c = approximate_inverse(full)
+        return np.concatenate([c[index], c[n:]])
+
+    rhs = np.concatenate([top, bottom])
+    sol = refine(K, K.absolute(), solve, rhs, np.concatenate([x[index], y]))
+    if sol is None:
+        return None
+    x[index], y = sol[:k], sol[k:]
+    slacks = _free_slacks(qp, free)
+    if slacks is not None:
+        # As in :func:`solve_on_partition`: a free slack's row multiplier
+        # from its stationarity, and the slack from its row, each by one
+        # division (QGROW7, QGROW22: the absolute gap of the terms of 1e8).
+        cols, rows, a = slacks
+        y[rows] = -qp.q[cols] / a
+        x[cols] = 0.0
+        x[cols] = (qp.b[rows] - np.asarray(qp.A[rows] @ x).ravel()) / a
+    x = clip_to_box(x, qp.lb, qp.ub)
+    return None if x is None else (x, y)
+
+
+class _PartitionMatrix:
+    """[[P_FF, A_F'], [A_F, 0]] as products with P and A: no submatrix is formed."""
+
+    def __init__(self, diag, P, A, index: np.ndarray, n: int):
+        self.diag, self.P, self.A, self.index, self.n = diag, P, A, index, n
+
+    def _curvature(self, v: np.ndarray) -> np.ndarray:
+        return self.diag * v if self.diag is not None else self.P @ v
+
+    def right_hand_side(self, q, b, x_fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(-q_F - P_FB x_B, b - A_B x_B), x_fixed being x_B beside zeros."""
+        return (-q - self._curvature(x_fixed))[self.index], b - self.A @ x_fixed
+
+    def __matmul__(self, s: np.ndarray) -> np.ndarray:
+        k = self.index.size
+        v = np.zeros(self.n)
+        v[self.index] = s[:k]
+        top = (self._curvature(v) + self.A.T @ s[k:])[self.index]
+        return np.concatenate([top, self.A @ v])
+
+    def absolute(self) -> _PartitionMatrix:
+        diag = None if self.diag is None else np.abs(self.diag)
+        P = None if self.P is None else abs(self.P)
+        return _PartitionMatrix(diag, P, abs(self.A), self.index, self.n)
 
 
 def solve_on_partition(

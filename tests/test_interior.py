@@ -7,14 +7,16 @@ import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from problems import PEERS, qpsolvers_kkt_rel, solve, staircase_rows
+from problems import PEERS, definite_P, qpsolvers_kkt_rel, solve, staircase_rows
 from test_dual_active_set import dense_problem
 from test_known_failures import wide_curvature_problem
 from test_semidefinite import psd_problem
 
 from comparisons.corpora import maros
+from qpsolvers_partition import _interior
 from qpsolvers_partition._active_set import Settings
 from qpsolvers_partition._alm_system import NewtonSystem
+from qpsolvers_partition._box import Partition
 from qpsolvers_partition._interior import solve_interior
 from qpsolvers_partition._interior_system import (
     DenseNewton,
@@ -23,6 +25,7 @@ from qpsolvers_partition._interior_system import (
     SparseSchurNewton,
     newton_system,
 )
+from qpsolvers_partition._polish import polish_preconditioned, solve_on_partition
 from qpsolvers_partition._validation import normalize
 
 PEER = "clarabel" if "clarabel" in qpsolvers.available_solvers else None
@@ -57,11 +60,15 @@ def test_maros_problems_solved_by_the_interior_point_method(name):
     assert max(kkt["primal_residual_rel"], kkt["dual_residual_rel"]) <= 1e-12
 
 
-def test_wide_curvature_problem_solved_after_the_dual_iteration():
-    # cond(P) = 1e16: the dual iteration ends max_iter and the augmented
-    # Lagrangian fails (a known failure until session 17); the interior
+@pytest.mark.parametrize("seed", [9, 32])
+def test_wide_curvature_problem_solved_after_the_dual_iteration(seed):
+    # cond(P) = 1e16: the dual iteration fails and so does the augmented
+    # Lagrangian (known failures until sessions 17 and 21); the interior
     # point method, the last resort's first attempt, finds the partition.
-    problem = wide_curvature_problem(9)
+    # Seed 32's polish is found only by refinement on the method's own
+    # factorisation (``_polish.polish_preconditioned``): the partition's
+    # fresh LU refines to no solution there.
+    problem = wide_curvature_problem(seed)
     sol = solve(problem)
     assert sol.found and "interior_point" in sol.extras["safeguards"]
     assert qpsolvers_kkt_rel(sol) <= 1e-9
@@ -443,3 +450,58 @@ def test_the_interior_point_method_runs_once_per_solve(first, monkeypatch):
     problem = qpsolvers.Problem(np.eye(3), np.ones(3), lb=np.zeros(3), ub=np.ones(3))
     solve(problem)
     assert len(calls) == 1
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.booleans(), st.booleans())
+def test_the_preconditioned_polish_agrees_with_the_factored_one(seed, sparse, diagonal):
+    # Both polishes solve the partition's KKT system: the one by refinement
+    # on an approximate inverse (here the regularised K with the fixed
+    # variables weighted out, as the interior point method provides) must
+    # land on the factored polish's x and y, from a rough start.
+    rng = np.random.default_rng(seed)
+    n, m = 30, 8
+    A = rng.standard_normal((m, n))
+    P = np.diag(rng.uniform(0.5, 2.0, n)) if diagonal else definite_P(rng, n, True)
+    lower = np.zeros(n, dtype=bool)
+    lower[rng.choice(n, 10, replace=False)] = True
+    # The solution on the partition: x* inside the box on the free variables.
+    x_star = np.where(lower, -1.0, rng.uniform(-0.5, 0.5, n))
+    y_star = rng.standard_normal(m)
+    q = -(P @ x_star + A.T @ y_star) + np.where(lower, rng.uniform(0.1, 1.0, n), 0.0)
+    problem = qpsolvers.Problem(
+        spa.csc_matrix(P) if sparse else P, q,
+        A=spa.csc_matrix(A) if sparse else A, b=A @ x_star, lb=-np.ones(n), ub=np.ones(n),
+    )  # fmt: skip
+    qp = normalize(*problem.unpack())
+    part = Partition(lower, np.zeros(n, dtype=bool))
+    x = x_star + np.where(lower, 0.0, 1e-3 * rng.standard_normal(n))
+    y = y_star + 1e-3 * rng.standard_normal(m)
+    weights = np.where(part.free, 1e-9, 1e9)
+    K = np.block([[P + np.diag(weights), A.T], [A, -1e-9 * np.eye(m)]])
+    fast = polish_preconditioned(qp, x, part, y, spla.splu(spa.csc_matrix(K)).solve)
+    slow = solve_on_partition(qp, x, part, y)
+    assert fast is not None and slow is not None
+    assert np.abs(fast[0] - slow[0]).max() <= 1e-12
+    assert np.abs(fast[1] - slow[1]).max() <= 1e-12 * max(1.0, np.abs(slow[1]).max())
+    assert np.abs(fast[0] - x_star).max() <= 1e-12
+    assert np.array_equal(fast[0][lower], -np.ones(10))
+
+
+def test_a_useless_approximate_inverse_gives_no_polish():
+    qp = normalize(np.eye(3), np.ones(3), A=np.ones((1, 3)), b=np.ones(1))
+    part = Partition(np.zeros(3, dtype=bool), np.zeros(3, dtype=bool))
+    assert polish_preconditioned(qp, np.zeros(3), part, np.zeros(1), lambda r: 0.0 * r) is None
+
+
+def test_a_polish_at_rounding_ends_the_candidates(monkeypatch):
+    # QGROW7: its iterate's partition polishes to 1e-16, and the snapped
+    # candidate (5 ms of LU, no better) is not tried; the refinement on the
+    # interior point method's factorisation is a fallback only.
+    calls = []
+    polish = _interior.polish
+    monkeypatch.setattr(_interior, "polish", lambda *args: calls.append(1) or polish(*args))
+    monkeypatch.setattr(_interior, "polish_preconditioned", lambda *args: calls.append(2))
+    sol = solve(maros.load(names=["QGROW7"])[0].problem)
+    assert sol.found and sol.extras["safeguards"] == ["interior_point", "exact_polish"]
+    assert calls == [1]

@@ -11,7 +11,9 @@ since session 8 and are in ``test_sparse.py``. Since session 17 the interior
 point method (``_interior``), the last resort before the augmented
 Lagrangian, solves ``wide_curvature_problem(9)`` and the degenerate vertex
 ``dense_problem(22904, 6, 5, 6, True, True)`` found by the stress profile in
-session 16; both are in ``test_interior.py``.
+session 16; both are in ``test_interior.py``, and since session 21 (the
+interior point method's polish by refinement on its own factorisation)
+so is ``wide_curvature_problem(32)``, the last entry here.
 """
 
 import numpy as np
@@ -36,18 +38,14 @@ def wide_curvature_problem(seed: int, exponent: float = 8.0) -> qpsolvers.Proble
     Since session 9 the dual iteration goes on after a stall whose polish
     fails (up to ``_active_set.STALLS``): it fails 12 of 60 alone, and the
     last resort solves 10 of those 12. Since session 17 the interior point
-    method runs first in the last resort: 59 of 60 are solved (seed 32 is not).
+    method runs first in the last resort: 59 of 60 are solved, and since
+    session 21 all 60.
     """
     base = random_problem(seed, 40, 6, load=3.0)
     p = 10.0 ** np.random.default_rng(seed).choice([-exponent, 0.0, exponent], 40)
     return qpsolvers.Problem(
         np.diag(p), base.q * np.sqrt(p), A=base.A, b=base.b, lb=base.lb, ub=base.ub
     )
-
-
-@pytest.mark.xfail(strict=True, reason="cond(P) = 1e16: every path fails")
-def test_wide_curvature_range_solves():
-    assert solve(wide_curvature_problem(32)).found
 
 
 @pytest.mark.parametrize(
@@ -98,12 +96,3 @@ def test_max_iter_of_200_keeps_the_last_resort(seed, safeguard):
     # exact line search, which solves it in the dual iteration) still run.
     sol = solve(wide_curvature_problem(seed), max_iter=200)
     assert sol.found and safeguard in sol.extras["safeguards"]
-
-
-def test_wide_curvature_failure_is_honest():
-    problem = wide_curvature_problem(32)
-    sol = solve(problem)
-    assert not sol.found and sol.x is None and sol.extras["status"] in ("stalled", "max_iter")
-    if "daqp" in qpsolvers.available_solvers:
-        peer = qpsolvers.solve_problem(problem, solver="daqp", **PEERS["daqp"])
-        assert peer.found and qpsolvers_kkt_rel(peer) <= 1e-9  # it is solvable

@@ -567,7 +567,7 @@ def test_augmented_solve_through_S_is_checked_row_by_row():
         return float((np.abs(K @ sol - rhs) / size).max())
 
     solve = _kkt._schur_solver(h, A)
-    unchecked = _kkt._refine(K, K.absolute(), solve, rhs, solve(rhs))
+    unchecked = _kkt.refine(K, K.absolute(), solve, rhs, solve(rhs))
     assert rowwise(unchecked) > 1e-6
     x, y = solve_augmented(h, A, top, bottom)
     assert rowwise(np.concatenate([x, y])) <= _kkt.ROWWISE_TOL
@@ -680,7 +680,7 @@ def test_refinement_stops_once_it_diverges():
 
     # From near the solution: the residual grows from 1e-10 of the terms.
     start = np.ones(5) + 1e-10
-    assert _kkt._refine(K, abs(K), unstable, np.ones(5), start) is None
+    assert _kkt.refine(K, abs(K), unstable, np.ones(5), start) is None
     assert len(calls) < 10 < _kkt.REFINE_STEPS
 
 
@@ -694,7 +694,7 @@ def test_refinement_stops_when_rows_are_met_exactly():
         calls.append(1)
         return residual.copy()
 
-    sol = _kkt._refine(K, abs(K), exact, np.arange(1.0, 5.0), np.zeros(4))
+    sol = _kkt.refine(K, abs(K), exact, np.arange(1.0, 5.0), np.zeros(4))
     assert sol is not None and np.array_equal(sol, np.arange(1.0, 5.0))
     assert len(calls) <= 2  # one step to the exact answer, none wasted after it
 
@@ -710,7 +710,7 @@ def test_refinement_stops_when_its_rate_cannot_reach_the_tolerance():
         return 0.05 * residual
 
     start = np.ones(3) - 1e-12
-    assert _kkt._refine(K, abs(K), slow, np.ones(3), start) is None
+    assert _kkt.refine(K, abs(K), slow, np.ones(3), start) is None
     assert len(calls) <= _kkt.RATE_STEPS + 1 < _kkt.REFINE_STEPS
 
     calls.clear()
@@ -719,4 +719,4 @@ def test_refinement_stops_when_its_rate_cannot_reach_the_tolerance():
         calls.append(1)
         return 0.5 * residual
 
-    assert _kkt._refine(K, abs(K), fast, np.ones(3), start) is not None
+    assert _kkt.refine(K, abs(K), fast, np.ones(3), start) is not None
