@@ -2,9 +2,15 @@
 
     python -m comparisons.maros_benchmark [--max-n N] [--time-limit S] [--solvers a,b]
 
-Each solve runs in a forked child process that is killed at the time limit,
-so that solvers without a native limit (partition, proxqp, piqp) are charged
-it like the others. A solve succeeds when qpsolvers' primal residual, dual
+Each solver solves the problems one after the other in a worker process of
+its own, forked once from this one after a warm-up (as qpbenchmark runs them
+all in one process); the worker is killed at a solve's time limit, so that
+solvers without a native limit (partition, proxqp, piqp) are charged it like
+the others, and a new one takes the next problem. With ``--fork-each`` every
+solve runs in a fresh child instead, which charges each solve the copying of
+the memory pages it writes (copy-on-write after ``fork``): 1-70 ms a solve
+for partition, whose Python objects are many, measured in session 21.
+A solve succeeds when qpsolvers' primal residual, dual
 residual and duality gap are each <= 1e-9 (absolute), as in qpbenchmark's
 "high accuracy" settings. The summary gives success counts and the shifted
 geometric mean of the runtimes (shift 10 s, failures charged the time limit).
@@ -52,6 +58,53 @@ def _send_result(conn, function, args: tuple) -> None:
     conn.send(function(*args))
 
 
+class Worker:
+    """A forked process that runs ``function(*args)`` calls one after the other.
+
+    :meth:`call` returns the result, raises TimeoutError (the process is
+    killed; the next call starts a new one) or EOFError (it died).
+    """
+
+    def __init__(self, function):
+        self.function, self.proc = function, None
+
+    def _start(self) -> None:
+        ctx = mp.get_context("fork")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve, args=(child, self.function))
+        self.proc.start()
+        child.close()
+
+    def call(self, args: tuple, seconds: float):
+        if self.proc is None:
+            self._start()
+        self.conn.send(args)
+        if not self.conn.poll(seconds):
+            self.close()
+            raise TimeoutError
+        try:
+            return self.conn.recv()
+        except EOFError:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.join()
+            self.conn.close()
+            self.proc = None
+
+
+def _serve(conn, function) -> None:
+    while True:
+        try:
+            args = conn.recv()
+        except EOFError:
+            return
+        conn.send(function(*args))
+
+
 def _solve(problem, solver: str, kwargs: dict) -> tuple:
     warnings.simplefilter("ignore")
     try:
@@ -68,16 +121,20 @@ def _solve(problem, solver: str, kwargs: dict) -> tuple:
         return np.inf, False, (np.inf,) * 3, f"{type(exc).__name__}: {exc}"[:80]
 
 
-def run_one(problem, solver: str, time_limit: float) -> dict:
-    """Solve in a child process; returns time, success and residuals."""
+def run_one(problem, solver: str, time_limit: float, worker: Worker | None = None) -> dict:
+    """Solve in ``worker`` (or a child process of its own); returns time, success and residuals."""
     label = DEFAULT if solver == "partition" else HIGH
     kwargs = settings_for(solver, label, time_limit)
+    args = (prepare(problem, solver), solver, kwargs)
     try:
-        elapsed, found, residuals, status = run_in_child(
-            _solve, (prepare(problem, solver), solver, kwargs), time_limit + 1.0
-        )
+        if worker is None:
+            elapsed, found, residuals, status = run_in_child(_solve, args, time_limit + 1.0)
+        else:
+            elapsed, found, residuals, status = worker.call(args, time_limit + 1.0)
     except TimeoutError:
         elapsed, found, residuals, status = np.inf, False, (np.inf,) * 3, "time limit"
+    except EOFError:
+        elapsed, found, residuals, status = np.inf, False, (np.inf,) * 3, "crashed"
     success = found and max(residuals) <= TOLERANCE and elapsed <= time_limit
     return dict(time=elapsed, success=success, residuals=residuals, status=status)
 
@@ -101,6 +158,9 @@ def main(argv=None) -> None:
     parser.add_argument("--max-n", type=int, default=1000, help="largest number of variables")
     parser.add_argument("--time-limit", type=float, default=10.0, help="seconds per solve")
     parser.add_argument("--solvers", default=None, help="comma-separated (default: all installed)")
+    parser.add_argument(
+        "--fork-each", action="store_true", help="a fresh child process for every solve"
+    )
     args = parser.parse_args(argv)
     requested = args.solvers.split(",") if args.solvers else ["partition"] + PEERS
     solvers = [s for s in select(requested) if s in SETTINGS]
@@ -109,6 +169,7 @@ def main(argv=None) -> None:
     # paid again in every forked child and timed as solve time.
     for solver in solvers:
         run_warm_up(problems[0].problem, solver)
+    workers = {s: None if args.fork_each else Worker(_solve) for s in solvers}
     print(f"{len(problems)} problems with n <= {args.max_n}, time limit {args.time_limit} s")
     print("problem   n      " + "  ".join(f"{s:>10}" for s in solvers))
     charged = {s: [] for s in solvers}
@@ -118,11 +179,14 @@ def main(argv=None) -> None:
             if skip_reason(solver, bench.n):
                 out = dict(time=np.inf, success=False, status="skipped")
             else:
-                out = run_one(bench.problem, solver, args.time_limit)
+                out = run_one(bench.problem, solver, args.time_limit, workers[solver])
             ok = out["success"]
             charged[solver].append(out["time"] if ok else args.time_limit)
             cells.append(f"{out['time']:9.3f}s" if ok else f"{'fail':>10}")
         print(f"{bench.name:9} {bench.n:6d} " + "  ".join(cells), flush=True)
+    for worker in workers.values():
+        if worker is not None:
+            worker.close()
     print()
     means = {s: shifted_geometric_mean(t) for s, t in charged.items()}
     best = min(means.values())

@@ -296,3 +296,39 @@ def test_families_command_checks_partition_against_the_peers(capsys, monkeypatch
     monkeypatch.setattr(families, "feasible", lambda pr, x: False)
     assert families.main(["--seeds", "1", "--only", "lp"]) == 1
     assert "wrong answers: 1" in capsys.readouterr().out
+
+
+def _echo_or_wait(value, seconds):
+    import time
+
+    time.sleep(seconds)
+    return value
+
+
+def test_a_maros_worker_serves_calls_in_turn_and_is_replaced_after_a_timeout():
+    from comparisons.maros_benchmark import Worker
+
+    worker = Worker(_echo_or_wait)
+    try:
+        first = worker.proc
+        assert first is None  # started by the first call
+        assert worker.call((1, 0.0), 10.0) == 1
+        pid = worker.proc.pid
+        assert worker.call((2, 0.0), 10.0) == 2
+        assert worker.proc.pid == pid  # the same process serves the next call
+        with pytest.raises(TimeoutError):
+            worker.call((3, 5.0), 0.2)
+        assert worker.proc is None
+        assert worker.call((4, 0.0), 10.0) == 4  # a new process
+        assert worker.proc.pid != pid
+    finally:
+        worker.close()
+
+
+def test_the_maros_benchmark_runs_in_workers_and_in_fresh_children(capsys):
+    from comparisons import maros_benchmark
+
+    for flags in ([], ["--fork-each"]):
+        maros_benchmark.main(["--max-n", "5", "--solvers", "partition", *flags])
+        out = capsys.readouterr().out
+        assert "partition     4/4" in out
