@@ -17,9 +17,9 @@ import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 
 try:
-    from ._sparse_ldl import SymbolicLDL
+    from ._sparse_ldl import SupernodalCholesky, SymbolicLDL
 except ImportError:  # not built: SuperLU's LU alone
-    SymbolicLDL = None
+    SupernodalCholesky = SymbolicLDL = None
 
 # Changed diagonal entries up to which a step reuses the last factor, the
 # residual (relative to the largest term of the system) such a solve must
@@ -134,7 +134,10 @@ class NewtonSystem:
                 self._reorder(lu)
                 return True
             lu = None
-            if self._symbolic is not None:
+            if isinstance(self._symbolic, SupernodalCholesky):
+                K = self.reordered
+                lu = self._symbolic.factor(K.indptr, K.indices, data[self.source], True)
+            elif self._symbolic is not None:
                 lu = self._symbolic.factor(*self._upper_pattern, data[self._upper_source])
             if lu is None:  # a zero diagonal pivot, or no compiled L D L'
                 K = self.reordered
@@ -216,8 +219,10 @@ class NewtonSystem:
             indptr = np.concatenate([[0], np.cumsum(counts)])
             self._upper_pattern = (indptr, reordered.indices[upper])
             symbolic = SymbolicLDL(*self._upper_pattern)
-            # A factor with long columns: SuperLU's supernodes are the faster.
-            self._symbolic = symbolic if symbolic.pays else None
+            # A factor with long columns: its supernodes (BLAS) are the faster.
+            if symbolic.supernodal:
+                symbolic = SupernodalCholesky(symbolic, *self._upper_pattern)
+            self._symbolic = symbolic
 
 
 def outer_indices(M) -> np.ndarray:

@@ -411,17 +411,44 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     # positive definite, so its L D L' is stable where K's is not (CONT-200:
     # K's diverged in refinement, 0.44 s, before K's LU, 0.96 s; S's 0.42 s).
     schur = H_FF.ndim == 1 and not dense and m >= SPARSE_MIN_ROWS and bool((H_FF > 0.0).all())
-    for relative in REFINE_EPS:
-        eps = relative * max(1.0, float(absK.max()))
-        shift = eps * signs
-        solvers = _regularised_solvers(K, shift, dense)
-        if schur:
-            solvers = itertools.chain(_sparse_schur_solvers(H_FF + eps, A_F, eps), solvers)
-        for solve, rowwise_tol in solvers:
-            best = refine(K, absK, solve, rhs, start, rowwise_tol)
-            if best is not None:
-                return best[:k], best[k:]
+    epsilons = [relative * max(1.0, float(absK.max())) for relative in REFINE_EPS]
+    # The cheaper factorisations at every shift before the dearer ones: S's
+    # (positive definite), K's compiled L D L' (CONT-300's polish: 4e-12
+    # refines to no solution, 4e-8 does, 0.4 s a factor against SuperLU's
+    # 2.6 s), then SuperLU's.
+    analysis: list = []  # the compiled factorisation's order and analysis, once
+    stages = [
+        *((lambda e=e: _sparse_schur_solvers(H_FF + e, A_F, e)) for e in epsilons if schur),
+        *(
+            (lambda e=e: _compiled_solvers(K, e * signs, analysis))
+            for e in epsilons
+            if not dense and K.shape[0] >= LDL_FIRST_MIN
+        ),
+        *((lambda e=e: _regularised_solvers(K, e * signs, dense)) for e in epsilons),
+    ]
+    for solve, rowwise_tol in itertools.chain.from_iterable(stage() for stage in stages):
+        best = refine(K, absK, solve, rhs, start, rowwise_tol)
+        if best is not None:
+            return best[:k], best[k:]
     return None
+
+
+def _compiled_solvers(K, shift: np.ndarray, analysis: list):
+    """(solve with K + diag(shift), inf) by the compiled L D L' in a minimum-degree order.
+
+    ``analysis`` keeps the order and analysis for the next shift; nothing
+    where the kernels are not built or the factor meets a zero pivot.
+    """
+    from ._sparse_schur import factor_in_order, symmetric_analysis  # (it imports this module)
+
+    _deadline.check()
+    regularised = spa.csc_matrix(K + spa.diags(shift))
+    if not analysis:
+        analysis.extend(symmetric_analysis(regularised)[:2])
+    if analysis[1] is not None:
+        solve = factor_in_order(regularised, analysis[0], analysis[1], ldl=True)
+        if solve is not None:
+            yield solve, np.inf
 
 
 def _regularised_solvers(K, shift: np.ndarray, dense: bool):
@@ -432,7 +459,8 @@ def _regularised_solvers(K, shift: np.ndarray, dense: bool):
             yield solve, np.inf
         return
     regularised = spa.csc_matrix(K + spa.diags(shift))
-    for options in REFINE_FACTORS if K.shape[0] >= LDL_FIRST_MIN else REFINE_FACTORS[1:]:
+    ldl_first = K.shape[0] >= LDL_FIRST_MIN
+    for options in REFINE_FACTORS if ldl_first else REFINE_FACTORS[1:]:
         # A polish can try several factorisations of seconds each (the
         # proximal loop on 4000 infeasible rows: 37 s a polish).
         _deadline.check()
@@ -449,27 +477,33 @@ def _sparse_schur_solvers(h: np.ndarray, A_F, c: float):
     diagonal. The rowwise test is the dense Schur polish's
     (``solve_augmented``): S loses rows of A x = b beside large multipliers.
     """
+    from ._sparse_schur import ldl, sparse_gram, sparse_gram_plan  # (it imports this module)
+
     inv = 1.0 / h
     k, m = h.size, A_F.shape[0]
     A_F = spa.csc_matrix(A_F)
     if gram_dense_by_a_column(A_F):  # S is dense: K's own factors
         return
-    S = spa.csc_matrix(A_F @ spa.diags(inv) @ A_F.T + c * spa.eye(m))
+    # The dual iteration's sparse S and its compiled factorisations, in an
+    # order of this A_F's own (not cached: each polish has its free set).
+    plan = sparse_gram_plan(A_F, cache=False)
+    if plan is None:
+        return
+    S = sparse_gram(plan, inv).matrix
     # A denser S fills its factor towards m^3 / 3 flops, where K's own
     # factor stays sparse: 2000 random sparse inequalities, lifted and
     # doubled (m = 4000, S 10 % full), 2.3 s a factor against K's 0.3 s.
     if S.nnz > SCHUR_POLISH_MAX_FILL * m * m:
         return
-    try:
-        lu = spla.splu(S, **REFINE_FACTORS[0])
-    except RuntimeError:
+    lu = ldl(spa.csc_matrix(S + c * spa.eye(m)), 0.0, plan.symbolic)
+    if lu is None:
         return
-    if not np.array_equal(lu.perm_r, lu.perm_c):
-        return
+    order = plan.order
 
     def solve(rhs: np.ndarray) -> np.ndarray:
         top = rhs[:k]
-        y = lu.solve(A_F @ (inv * top) - rhs[k:])
+        y = np.empty(m)
+        y[order] = lu.solve((A_F @ (inv * top) - rhs[k:])[order])
         return np.concatenate([inv * (top - A_F.T @ y), y])
 
     yield solve, ROWWISE_TOL

@@ -25,16 +25,22 @@ space does (``LDLFactor.ends``).
 """
 
 from libc.math cimport INFINITY
+from scipy.linalg.cython_blas cimport dgemm, dtrsm
+from scipy.linalg.cython_lapack cimport dpotrf
 
 import numpy as np
 
-# The flop-weighted mean column count of L (flops / nnz(L)) above which
-# SuperLU's supernodal LU is the faster, measured against this kernel on one
-# core: QSCSD8 19 (kernel 0.19x SuperLU's time), QGROW22 22 (0.32x), STCQP2
-# 200 (0.86x), CONT-200's Schur complement 211 (1.0x); a review's random
-# sparse KKT matrices psd_2025 581 (1.83x), lp_like_4079 630 (1.77x),
-# psd_2196 807 (2.0x), spd_1136 826 (1.54x).
-DENSE_COLUMNS = 300.0
+# The flop-weighted mean column count of L (flops / nnz(L)) from which the
+# supernodal factorisation (:class:`SupernodalCholesky`, relaxed supernodes)
+# is the faster, on one core, in minimum-degree orders. Its L D L' of
+# Maros-Meszaros KKT matrices: QSCSD8 19 (1.54x the up-looking time),
+# QGROW22 22 (1.23x), CVXQP2_M 138 (0.40x), STCQP1 149 (0.42x), CVXQP1_M 178
+# (0.33x), STCQP2 200 (0.36x), CVXQP2_L 1156 (0.11x: 0.16 s, SuperLU's LU
+# 0.71 s); its Cholesky of grid Laplacians: 40 x 40 23 (1.42x), 80 x 80 46
+# (0.85x). Below, its BLAS calls per small supernode cost more (banded:
+# 1.3-5.7x). The up-looking kernel alone ran up to 2x slower than SuperLU
+# past 300 (a review's random KKT matrices).
+SUPERNODAL_FROM = 40.0
 
 
 def _checked_pattern(indptr, indices, n: int, dtype):
@@ -100,9 +106,9 @@ cdef class SymbolicLDL:
         return float(counts @ counts)
 
     @property
-    def pays(self) -> bool:
-        """Whether this kernel beats SuperLU here (``DENSE_COLUMNS``)."""
-        return self.flops <= DENSE_COLUMNS * max(self.nnz, 1)
+    def supernodal(self) -> bool:
+        """Whether :class:`SupernodalCholesky` factors this pattern faster (``SUPERNODAL_FROM``)."""
+        return self.flops >= SUPERNODAL_FROM * max(self.nnz, 1)
 
     def factor(self, indptr, indices, data):
         """L D L' of the matrix of this upper triangle, or None at a zero pivot.
@@ -240,3 +246,383 @@ cdef class LDLFactor:
             for p in range(self.Lp[i], self.ends[i]):
                 s -= self.Lx[p] * x[self.Li[p]]
             x[i] = s
+
+
+# Relaxed supernodes (CHOLMOD's defaults): a supernode joins the next one,
+# its parent, while the merged panel has at most RELAX_COLUMNS[i] columns and
+# less than RELAX_ZEROS[i] of its entries explicit zeros (any width under the
+# last fraction). Wider panels, fewer BLAS calls.
+cdef Py_ssize_t[3] RELAX_COLUMNS = [4, 16, 48]
+cdef double[3] RELAX_ZEROS = [0.8, 0.1, 0.05]
+
+
+def _relaxed(list starts, Py_ssize_t n, Py_ssize_t[::1] parent, Py_ssize_t[::1] counts) -> list:
+    """The first columns of the supernodes after merging each into its parent where it pays.
+
+    Only adjacent supernodes merge (the child's last column just before the
+    parent's first), so each stays a range of columns. A child's rows below
+    its columns lie in its parent's, so the merged panel has the child's
+    columns plus the parent's rows; its true entries are the columns' own.
+    """
+    cdef Py_ssize_t ns = len(starts), s, f, l, width, merged_width
+    cdef double stored, true_entries, merged_true, zeros
+    if ns < 2:
+        return starts
+    bounds_array = np.array(starts + [n], dtype=np.intp)
+    cdef Py_ssize_t[::1] bounds = bounds_array
+    # entries[j]: the true entries of columns 0..j-1 (diagonal included).
+    entries_array = np.concatenate([[0.0], np.cumsum(np.asarray(counts) + 1.0)])
+    cdef double[::1] entries = entries_array
+    out = [starts[0]]
+    width = bounds[1] - bounds[0]
+    true_entries = entries[bounds[1]] - entries[bounds[0]]
+    for s in range(1, ns):
+        f, l = bounds[s], bounds[s + 1]
+        merged_width = width + (l - f)
+        merged_true = true_entries + entries[l] - entries[f]
+        stored = merged_width * (width + counts[f] + 1.0) - merged_width * (merged_width - 1) / 2.0
+        zeros = 1.0 - merged_true / stored
+        # The previous group's last column has this supernode's first as parent.
+        if parent[f - 1] == f and (
+            merged_width <= RELAX_COLUMNS[0]
+            or (merged_width <= RELAX_COLUMNS[1] and zeros < RELAX_ZEROS[0])
+            or (merged_width <= RELAX_COLUMNS[2] and zeros < RELAX_ZEROS[1])
+            or zeros < RELAX_ZEROS[2]
+        ):
+            width, true_entries = merged_width, merged_true
+        else:
+            out.append(f)
+            width, true_entries = l - f, entries[l] - entries[f]
+    return out
+
+
+cdef class SupernodalCholesky:
+    """The supernodes of a positive definite matrix's Cholesky factor, for BLAS.
+
+    Columns j and j + 1 share a supernode where j + 1 is j's only child's
+    parent in the elimination tree and their columns of L have the same rows
+    below it (fundamental supernodes): a supernode's columns form one dense
+    panel, and the updates between supernodes are matrix products (left-looking,
+    as CHOLMOD's supernodal factorisation). On factors with long columns
+    (CONT-200's Schur complement: columns of about 200 entries on average)
+    this runs at BLAS-3 speed where the up-looking loop of
+    :class:`SymbolicLDL` moves one entry at a time.
+
+    Built from the :class:`SymbolicLDL` of the same upper triangle's pattern;
+    :meth:`factor` takes a matrix (CSC, both triangles or the lower one:
+    entries above the diagonal are ignored) whose pattern lies inside it.
+    """
+
+    cdef Py_ssize_t n, ns, work, scaled, widest
+    cdef Py_ssize_t[::1] start, rows_ptr, rows, x_ptr, owner
+
+    def __init__(self, SymbolicLDL symbolic, indptr, indices):
+        cdef Py_ssize_t n = symbolic.n, j, k, p, i, s, f
+        checked = _checked_pattern(indptr, indices, n, np.intp)
+        cdef Py_ssize_t[::1] Ap = checked[0]
+        cdef Py_ssize_t[::1] Ai = checked[1]
+        cdef Py_ssize_t[::1] parent = symbolic.parent
+        counts_array = np.diff(np.asarray(symbolic.Lp))
+        cdef Py_ssize_t[::1] counts = counts_array
+        children_array = np.bincount(np.asarray(parent)[np.asarray(parent) >= 0], minlength=n)
+        cdef Py_ssize_t[::1] children = children_array.astype(np.intp)
+        starts = [0] if n else []
+        for j in range(1, n):
+            if not (parent[j - 1] == j and counts[j - 1] == counts[j] + 1 and children[j] == 1):
+                starts.append(j)
+        starts = _relaxed(starts, n, parent, counts)
+        self.n, self.ns = n, len(starts)
+        self.start = np.array(starts + [n], dtype=np.intp)
+        self.owner = np.repeat(np.arange(self.ns), np.diff(np.asarray(self.start))).astype(np.intp)
+        # A supernode's rows: its columns' rows together (the structure of
+        # its first column alone where it is fundamental). Row k of L holds
+        # the columns on the tree paths from the entries of column k of the
+        # triangle up to k: counted first, then filled (k rising: sorted).
+        cdef Py_ssize_t[::1] last = np.full(self.ns, -1, dtype=np.intp)
+        cdef Py_ssize_t[::1] mark = np.full(n, -1, dtype=np.intp)
+        sizes_array = np.zeros(self.ns, dtype=np.intp)
+        cdef Py_ssize_t[::1] sizes = sizes_array
+        cdef Py_ssize_t[::1] fill
+        cdef int sweep
+        for sweep in range(2):
+            if sweep == 1:
+                self.rows_ptr = np.concatenate([[0], np.cumsum(sizes_array)]).astype(np.intp)
+                self.rows = np.empty(self.rows_ptr[self.ns], dtype=np.intp)
+                fill = np.asarray(self.rows_ptr)[:-1].copy()
+                last[:] = -1
+                mark[:] = -1
+            for k in range(n):
+                s = self.owner[k]
+                last[s] = k
+                if sweep == 0:
+                    sizes[s] += 1
+                else:
+                    self.rows[fill[s]] = k
+                    fill[s] += 1
+                mark[k] = k
+                for p in range(Ap[k], Ap[k + 1]):
+                    i = Ai[p]
+                    while i < k and mark[i] != k:
+                        mark[i] = k
+                        s = self.owner[i]
+                        if last[s] != k:
+                            last[s] = k
+                            if sweep == 0:
+                                sizes[s] += 1
+                            else:
+                                self.rows[fill[s]] = k
+                                fill[s] += 1
+                        i = parent[i]
+        widths = np.diff(np.asarray(self.start))
+        self.x_ptr = np.concatenate([[0], np.cumsum(sizes_array * widths)]).astype(np.intp)
+        below = sizes_array - widths
+        self.work = int((below.astype(np.int64) ** 2).max(initial=0))
+        self.scaled = int((below.astype(np.int64) * widths).max(initial=0))
+        self.widest = int(widths.max(initial=0))
+
+    @property
+    def supernodes(self) -> int:
+        return int(self.ns)
+
+    def factor(self, indptr, indices, data, bint ldl=False):
+        """L L' of the matrix, or None where it is not numerically positive definite.
+
+        With ``ldl``, L D L' (L unit lower triangular) with diagonal pivots, as
+        :meth:`SymbolicLDL.factor`, for a quasi-definite matrix: None at a
+        zero pivot. ValueError for an entry outside the analysed pattern.
+        """
+        checked = _checked_pattern(indptr, indices, self.n, np.intp)
+        cdef Py_ssize_t[::1] Ap = checked[0]
+        cdef Py_ssize_t[::1] Ai = checked[1]
+        cdef const double[::1] Ax = np.ascontiguousarray(data, dtype=np.double)
+        if Ax.shape[0] < Ap[self.n]:
+            raise ValueError("data has fewer entries than indices")
+        cdef CholeskyFactor out = CholeskyFactor.__new__(CholeskyFactor)
+        out.n, out.ns = self.n, self.ns
+        out.start, out.rows_ptr, out.rows, out.x_ptr = self.start, self.rows_ptr, self.rows, self.x_ptr
+        out.X = np.zeros(self.x_ptr[self.ns], dtype=np.double)
+        out.D = np.ones(self.n if ldl else 0, dtype=np.double)
+        out.ldl = ldl
+        cdef Py_ssize_t[::1] head = np.full(self.ns, -1, dtype=np.intp)
+        cdef Py_ssize_t[::1] link = np.full(self.ns, -1, dtype=np.intp)
+        cdef Py_ssize_t[::1] position = np.zeros(self.ns, dtype=np.intp)
+        cdef Py_ssize_t[::1] local = np.zeros(self.n, dtype=np.intp)
+        cdef Py_ssize_t[::1] stamp = np.full(self.n, -1, dtype=np.intp)
+        cdef double[::1] U = np.empty(max(self.work, 1), dtype=np.double)
+        cdef double[::1] W = np.empty(max(self.scaled if ldl else 0, 1), dtype=np.double)
+        cdef double[::1] P = np.empty(max(self.widest * PANEL_BLOCK if ldl else 0, 1), dtype=np.double)
+        cdef int status
+        with nogil:
+            status = self._factor(Ap, Ai, Ax, out, head, link, position, local, stamp, U, W, P, ldl)
+        if status < 0:
+            raise ValueError("the matrix does not match the analysed pattern")
+        return out if status == 1 else None
+
+    cdef int _factor(
+        self,
+        Py_ssize_t[::1] Ap,
+        Py_ssize_t[::1] Ai,
+        const double[::1] Ax,
+        CholeskyFactor out,
+        Py_ssize_t[::1] head,
+        Py_ssize_t[::1] link,
+        Py_ssize_t[::1] position,
+        Py_ssize_t[::1] local,
+        Py_ssize_t[::1] stamp,
+        double[::1] U,
+        double[::1] W,
+        double[::1] P,
+        bint ldl,
+    ) noexcept nogil:
+        # 1: factored; 0: not positive definite (a zero pivot with ldl); -1:
+        # an entry outside the pattern.
+        cdef Py_ssize_t J, K, nextK, f, l, r0, rK, p, p0, p1, c, r, ii, jj, col, t
+        cdef int w, nr, wK, nrK, nR, nC, below, info
+        cdef double one = 1.0, zero = 0.0, pivot, scale
+        cdef double* X
+        cdef double* XK
+        cdef double* L
+        out.smallest = INFINITY
+        out.positive = 0
+        for J in range(self.ns):
+            f, l = self.start[J], self.start[J + 1]
+            w = <int>(l - f)
+            r0 = self.rows_ptr[J]
+            nr = <int>(self.rows_ptr[J + 1] - r0)
+            X = &out.X[self.x_ptr[J]]
+            for ii in range(nr):
+                local[self.rows[r0 + ii]] = ii
+                stamp[self.rows[r0 + ii]] = J
+            for c in range(f, l):
+                for p in range(Ap[c], Ap[c + 1]):
+                    r = Ai[p]
+                    if r < c:
+                        continue
+                    if stamp[r] != J:
+                        return -1
+                    X[local[r] + (c - f) * nr] += Ax[p]
+            # Each supernode K below with rows in J's columns: X_J -= L_K[R] L_K[C]'.
+            K = head[J]
+            head[J] = -1
+            while K != -1:
+                nextK = link[K]
+                rK = self.rows_ptr[K]
+                nrK = <int>(self.rows_ptr[K + 1] - rK)
+                wK = <int>(self.start[K + 1] - self.start[K])
+                p0 = position[K]
+                p1 = p0
+                while p1 < nrK and self.rows[rK + p1] < l:
+                    p1 += 1
+                nC = <int>(p1 - p0)
+                nR = <int>(nrK - p0)
+                XK = &out.X[self.x_ptr[K]]
+                L = &XK[p0]
+                if ldl:  # L_K[C] D_K, then L_K[R] (L_K[C] D_K)'
+                    for t in range(wK):
+                        scale = out.D[self.start[K] + t]
+                        for jj in range(nC):
+                            W[jj + t * nC] = XK[p0 + jj + t * nrK] * scale
+                    L = &W[0]
+                dgemm(b"N", b"T", &nR, &nC, &wK, &one, &XK[p0], &nrK, L,
+                      &nrK if not ldl else &nC, &zero, &U[0], &nR)
+                for jj in range(nC):
+                    col = self.rows[rK + p0 + jj] - f
+                    for ii in range(jj, nR):
+                        r = self.rows[rK + p0 + ii]
+                        if stamp[r] != J:
+                            return -1
+                        X[local[r] + col * nr] -= U[ii + jj * nR]
+                position[K] = p1
+                if p1 < nrK:
+                    t = self.owner[self.rows[rK + p1]]
+                    link[K] = head[t]
+                    head[t] = K
+                K = nextK
+            below = nr - w
+            if ldl:
+                if not _ldl_panel(X, w, nr, &out.D[f], &P[0]):
+                    return 0
+                for ii in range(w):
+                    pivot = out.D[f + ii]
+                    out.positive += pivot > 0.0
+                    if pivot < out.smallest:
+                        out.smallest = pivot
+            else:
+                dpotrf(b"L", &w, X, &nr, &info)
+                if info != 0:
+                    return 0
+                for ii in range(w):
+                    pivot = X[ii + ii * nr] * X[ii + ii * nr]
+                    if pivot < out.smallest:
+                        out.smallest = pivot
+                out.positive += w
+                if below > 0:
+                    dtrsm(b"R", b"L", b"T", b"N", &below, &w, &one, X, &nr, &X[w], &nr)
+            if below > 0:
+                position[J] = w
+                t = self.owner[self.rows[r0 + w]]
+                link[J] = head[t]
+                head[t] = J
+        return 1
+
+
+# Columns per block of a panel's L D L': within a block plain loops, the
+# rest of the panel updated by one matrix product per block.
+cdef enum:
+    PANEL_BLOCK = 32
+
+
+cdef bint _ldl_panel(double* X, int w, int nr, double* D, double* W) noexcept nogil:
+    """L D L' of a panel's diagonal block, and its rows below divided through.
+
+    Diagonal pivots (quasi-definite: none needed), blocked: the columns of a
+    block by loops, then the panel's later columns at once by ``dgemm`` with
+    ``W`` (nr x PANEL_BLOCK) holding the block's L D. False at a zero pivot.
+    """
+    cdef Py_ssize_t j, c, i, b0, b1
+    cdef int nb, rows, cols
+    cdef double d, t, one = 1.0, minus = -1.0
+    b0 = 0
+    while b0 < w:
+        b1 = min(b0 + PANEL_BLOCK, w)
+        for j in range(b0, b1):
+            d = X[j + j * nr]
+            if d == 0.0:
+                return False
+            D[j] = d
+            X[j + j * nr] = 1.0
+            for i in range(j + 1, nr):
+                X[i + j * nr] /= d
+            for c in range(j + 1, b1):
+                t = X[c + j * nr] * d
+                if t != 0.0:
+                    for i in range(c, nr):
+                        X[i + c * nr] -= X[i + j * nr] * t
+        if b1 < w:
+            # X[b1:, b1:w] -= L[b1:, b0:b1] D L[b1:w, b0:b1]'
+            nb = <int>(b1 - b0)
+            rows = <int>(nr - b1)
+            cols = <int>(w - b1)
+            for j in range(b0, b1):
+                for i in range(b1, w):
+                    W[(i - b1) + (j - b0) * cols] = X[i + j * nr] * D[j]
+            dgemm(b"N", b"T", &rows, &cols, &nb, &minus, &X[b1 + b0 * nr], &nr, W, &cols,
+                  &one, &X[b1 + b1 * nr], &nr)
+        b0 = b1
+    return True
+
+
+cdef class CholeskyFactor:
+    """L L' (or L D L') from :meth:`SupernodalCholesky.factor` (a dense panel per supernode)."""
+
+    cdef Py_ssize_t n, ns
+    cdef Py_ssize_t[::1] start, rows_ptr, rows, x_ptr
+    cdef double[::1] X, D
+    cdef bint ldl
+    #: Number of positive pivots, and the smallest (L_jj^2; with ldl, D's).
+    cdef public Py_ssize_t positive
+    cdef public double smallest
+
+    def solve(self, b):
+        """(L L')^-1 b."""
+        x = np.array(b, dtype=np.double).ravel()
+        cdef double[::1] xv = x
+        if xv.shape[0] != self.n:
+            raise ValueError(f"b has {xv.shape[0]} entries, the matrix {self.n} rows")
+        if self.n:
+            with nogil:
+                self._solve(&xv[0])
+        return x
+
+    cdef void _solve(self, double* x) noexcept nogil:
+        # Column by column through each panel (plain loops: most panels are
+        # a column or two wide, where a BLAS call costs more than its work).
+        cdef Py_ssize_t J, f, r0, i, c, w, nr
+        cdef double v
+        cdef double* X
+        for J in range(self.ns):
+            f = self.start[J]
+            w = self.start[J + 1] - f
+            r0 = self.rows_ptr[J]
+            nr = self.rows_ptr[J + 1] - r0
+            X = &self.X[self.x_ptr[J]]
+            for c in range(w):
+                v = x[f + c] if self.ldl else x[f + c] / X[c + c * nr]
+                x[f + c] = v
+                if v != 0.0:
+                    for i in range(c + 1, nr):
+                        x[self.rows[r0 + i]] -= X[i + c * nr] * v
+        if self.ldl:
+            for i in range(self.n):
+                x[i] /= self.D[i]
+        for J in range(self.ns - 1, -1, -1):
+            f = self.start[J]
+            w = self.start[J + 1] - f
+            r0 = self.rows_ptr[J]
+            nr = self.rows_ptr[J + 1] - r0
+            X = &self.X[self.x_ptr[J]]
+            for c in range(w - 1, -1, -1):
+                v = x[f + c]
+                for i in range(c + 1, nr):
+                    v -= X[i + c * nr] * x[self.rows[r0 + i]]
+                x[f + c] = v if self.ldl else v / X[c + c * nr]

@@ -31,9 +31,9 @@ import scipy.sparse.linalg as spla
 from ._kkt import RANK_TOL, SPARSE_MIN_ROWS, gram_dense_by_a_column
 
 try:
-    from ._sparse_ldl import SymbolicLDL
+    from ._sparse_ldl import SupernodalCholesky, SymbolicLDL
 except ImportError:  # not built: SuperLU's LU alone
-    SymbolicLDL = None
+    SupernodalCholesky = SymbolicLDL = None
 
 # The switch from the dense S, measured on this machine (one BLAS thread; a
 # whole step: build S, factor, solve, 80% of the variables free):
@@ -75,7 +75,7 @@ class SparseGramPlan:
     symbolic: object = None
 
 
-def sparse_gram_plan(A) -> SparseGramPlan | None:
+def sparse_gram_plan(A, cache: bool = True) -> SparseGramPlan | None:
     """The plan of a sparse S when it is cheaper than a dense one, else None.
 
     Sparse when A is scipy.sparse with at least ``SPARSE_MIN_ROWS`` rows and
@@ -86,26 +86,19 @@ def sparse_gram_plan(A) -> SparseGramPlan | None:
     if not spa.issparse(A) or A.shape[0] < SPARSE_MIN_ROWS:
         return None
     A = spa.csc_matrix(A)
-    key = _pattern_key(A)
-    if key not in _ORDERS:
-        if len(_ORDERS) >= ORDERS_KEPT:
-            del _ORDERS[next(iter(_ORDERS))]
-        order = _gram_order(A)
-        _ORDERS[key] = None if order is None else (order, _symbolic_gram(A[order]))
-    if _ORDERS[key] is None:
+    if not cache:
+        analysis = _gram_analysis(A)
+    else:
+        key = _pattern_key(A)
+        if key not in _ORDERS:
+            if len(_ORDERS) >= ORDERS_KEPT:
+                del _ORDERS[next(iter(_ORDERS))]
+            _ORDERS[key] = _gram_analysis(A)
+        analysis = _ORDERS[key]
+    if analysis is None:
         return None
-    order, symbolic = _ORDERS[key]
+    order, symbolic = analysis
     return SparseGramPlan(order, spa.csc_matrix(A[order]), symbolic)
-
-
-def _symbolic_gram(A: spa.csc_matrix):
-    """The analysis of A A' (every S = A_F diag(w) A_F' has its pattern inside it)."""
-    if SymbolicLDL is None:
-        return None
-    pattern = spa.triu(_structure(A) @ _structure(A).T + spa.eye(A.shape[0]), format="csc")
-    pattern.sort_indices()
-    symbolic = SymbolicLDL(pattern.indptr, pattern.indices)
-    return symbolic if symbolic.pays else None  # else SuperLU's supernodes
 
 
 def _structure(A: spa.csc_matrix) -> spa.csc_matrix:
@@ -159,22 +152,83 @@ def _pattern_key(A: spa.csc_matrix) -> bytes:
     return digest.digest()
 
 
-def _gram_order(A: spa.csc_matrix) -> np.ndarray | None:
-    """The fill-reducing order of A A' when a sparse S pays (see :func:`sparse_gram_plan`)."""
+def _gram_analysis(A: spa.csc_matrix) -> tuple | None:
+    """(order, analysis) of A A' when a sparse S pays (see :func:`sparse_gram_plan`), else None.
+
+    Every S = A_F diag(w) A_F' has its pattern inside A A''s.
+    """
     m = A.shape[0]
     if gram_dense_by_a_column(A):
         return None
-    pattern = spa.csc_matrix(_structure(A) @ _structure(A).T)
+    order, analysis, flops = symmetric_analysis(spa.csc_matrix(_structure(A) @ _structure(A).T))
+    if SPARSE_FLOP_COST * flops >= m**3 / 3.0:
+        return None
+    return order, analysis
+
+
+def symmetric_analysis(pattern: spa.csc_matrix) -> tuple:
+    """(order, analysis, flops) of a symmetric pattern.
+
+    The order is SuperLU's minimum degree on it; the analysis that of the
+    compiled factorisations in that order (None where they are not built):
+    :class:`SymbolicLDL`'s, or :class:`SupernodalCholesky`'s where the
+    columns of L are long (``SymbolicLDL.supernodal``); flops sum_j |L_j|^2
+    with the diagonal, as SuperLU's L counts it.
+    """
+    m = pattern.shape[0]
+    pattern = spa.csc_matrix(pattern, copy=True)
     pattern.data[:] = 1.0
     # A dominant diagonal: the symbolic factorisation pivots on it.
     pattern = spa.csc_matrix(pattern + m * spa.eye(m))
-    lu = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", **SYMMETRIC)
-    counts = np.diff(spa.csc_matrix(lu.L).indptr).astype(float)
-    if SPARSE_FLOP_COST * float(counts @ counts) >= m**3 / 3.0:
-        return None
+    if SymbolicLDL is None:
+        lu = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", **SYMMETRIC)
+        counts = np.diff(spa.csc_matrix(lu.L).indptr).astype(float)
+        flops, perm, analysis = float(counts @ counts), lu.perm_c, None
+    else:
+        # SuperLU orders before it factors: its incomplete factor with all
+        # but the diagonal dropped gives the same order for a tenth of the
+        # time (CONT-200: 0.05 against 0.53 s; CONT-300 0.13 against 1.96 s).
+        perm = spla.spilu(
+            pattern, permc_spec="MMD_AT_PLUS_A", drop_tol=0.5, fill_factor=1.0, **SYMMETRIC
+        ).perm_c
     order = np.empty(m, dtype=int)
-    order[lu.perm_c] = np.arange(m)
-    return order
+    order[perm] = np.arange(m)
+    if SymbolicLDL is not None:
+        triangle = spa.triu(pattern[order][:, order], format="csc")
+        triangle.sort_indices()
+        analysis = SymbolicLDL(triangle.indptr, triangle.indices)
+        flops = analysis.flops + 2.0 * analysis.nnz + m
+        if analysis.supernodal:
+            analysis = SupernodalCholesky(analysis, triangle.indptr, triangle.indices)
+    return order, analysis, flops
+
+
+def factor_in_order(M: spa.csc_matrix, order: np.ndarray, analysis, ldl: bool):
+    """The compiled factor of M (symmetric CSC) in ``order`` on ``analysis``, or None.
+
+    ``ldl``: L D L' (quasi-definite M), else the pivots must be positive;
+    None at a zero pivot (or a non-positive one without ``ldl``), and where
+    M leaves the analysed pattern. Its ``solve`` takes and returns vectors in
+    M's own order.
+    """
+    reordered = spa.csc_matrix(M[order][:, order])
+    try:
+        if isinstance(analysis, SupernodalCholesky):
+            factor = analysis.factor(reordered.indptr, reordered.indices, reordered.data, ldl)
+        else:
+            upper = spa.triu(reordered, format="csc")
+            factor = analysis.factor(upper.indptr, upper.indices, upper.data)
+    except ValueError:
+        return None
+    if factor is None or (not ldl and factor.positive < M.shape[0]):
+        return None
+
+    def solve(r: np.ndarray) -> np.ndarray:
+        out = np.empty_like(r)
+        out[order] = factor.solve(r[order])
+        return out
+
+    return solve
 
 
 @dataclass
@@ -228,9 +282,12 @@ def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
     at an exactly zero column: both mean S is not definite.
     """
     if symbolic is not None:
-        upper = spa.triu(S, format="csc")
         try:
-            factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
+            if isinstance(symbolic, SupernodalCholesky):  # reads S's lower triangle
+                factor = symbolic.factor(S.indptr, S.indices, S.data)
+            else:
+                upper = spa.triu(S, format="csc")
+                factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
         except ValueError:  # outside the analysed pattern (a bug): SuperLU's factor below
             pass
         else:

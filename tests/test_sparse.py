@@ -629,7 +629,7 @@ def test_the_gram_plan_of_a_pattern_is_computed_once(monkeypatch):
     A = spa.random(600, 900, density=0.004, random_state=3, format="csr")
     first = sparse_gram_plan(A)
     calls = []
-    monkeypatch.setattr(_sparse_schur, "_gram_order", lambda M: calls.append(M))
+    monkeypatch.setattr(_sparse_schur, "_gram_analysis", lambda M: calls.append(M))
     again = sparse_gram_plan(spa.diags(np.linspace(1.0, 2.0, 600)) @ A)
     assert calls == []
     assert (first is None) == (again is None)

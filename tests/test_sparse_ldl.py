@@ -216,16 +216,149 @@ def test_sparse_schur_factors_with_the_kernel_as_with_superlu(monkeypatch):
     assert np.abs(steps[0] - steps[1]).max() <= 1e-9 * (1.0 + np.abs(steps[1]).max())
 
 
-def test_long_columns_are_left_to_superlu():
-    """The up-looking kernel has no supernodes: past DENSE_COLUMNS (flops per
-    entry of L) SuperLU's supernodal LU is the faster (a review: 2x on random
-    sparse KKT matrices with 500k-900k entries in L)."""
+def test_long_columns_take_the_supernodal_ldl(monkeypatch):
+    """The up-looking kernel has no supernodes: on factors with long columns
+    (flops per entry of L) it was up to 2x slower than SuperLU's supernodal LU
+    (a review, random sparse KKT matrices with 500k-900k entries in L); there
+    the supernodal L D L' factors K, with SuperLU's directions."""
     banded = upper(spa.diags([1.0, 4.0, 1.0], [-1, 0, 1], shape=(200, 200), format="csc"))
-    assert _sparse_ldl.SymbolicLDL(banded.indptr, banded.indices).pays
+    symbolic = _sparse_ldl.SymbolicLDL(banded.indptr, banded.indices)
+    assert not symbolic.supernodal
     dense = upper(spa.csc_matrix(np.ones((700, 700)) + 700.0 * np.eye(700)))
     symbolic = _sparse_ldl.SymbolicLDL(dense.indptr, dense.indices)
-    assert symbolic.flops > _sparse_ldl.DENSE_COLUMNS * symbolic.nnz and not symbolic.pays
+    assert symbolic.flops > 300 * symbolic.nnz and symbolic.supernodal
     P = spa.csc_matrix(np.ones((600, 600)) + 600.0 * np.eye(600))  # flops / nnz(L) ~ 400
-    system = NewtonSystem(P, spa.csc_matrix(np.ones((1, 600))))
-    assert system.factor(np.ones(601))
-    assert system._symbolic is None  # SuperLU factors it
+    A = spa.csc_matrix(np.ones((1, 600)))
+    extra = np.concatenate([np.ones(600), [-1.0]])
+    rhs = np.random.default_rng(0).standard_normal(601)
+    solves = []
+    for kernel in (_alm_system.SymbolicLDL, None):
+        monkeypatch.setattr(_alm_system, "SymbolicLDL", kernel)
+        system = NewtonSystem(P, A)
+        assert system.factor(extra) and system.factor(extra)  # the second in the kept order
+        assert isinstance(system._symbolic, _sparse_ldl.SupernodalCholesky) == (kernel is not None)
+        solves.append(system.solve(rhs))
+    assert np.abs(solves[0] - solves[1]).max() <= 1e-12 * np.abs(solves[1]).max()
+
+
+def _supernodal(M):
+    """The supernodal analysis of M's pattern (M symmetric, CSC)."""
+    U = upper(M)
+    return _sparse_ldl.SupernodalCholesky(
+        _sparse_ldl.SymbolicLDL(U.indptr, U.indices), U.indptr, U.indices
+    )
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), m=st.integers(1, 80), density=st.floats(0.0, 0.3))
+def test_supernodal_solves_match_dense_for_every_free_set(seed, m, density):
+    # S = A_F diag(w) A_F' + c I for several free sets, from one analysis of A A'.
+    rng = np.random.default_rng(seed)
+    n = 3 * m
+    A = spa.random(m, n, density, random_state=seed, format="csc")
+    analysis = _supernodal(spa.csc_matrix(abs(A) @ abs(A).T + spa.eye(m)))
+    for _ in range(3):
+        w = rng.random(n) * (rng.random(n) < rng.uniform(0.1, 1.0))
+        S = spa.csc_matrix(A @ spa.diags(w) @ A.T + rng.uniform(1e-3, 1.0) * spa.eye(m))
+        factor = analysis.factor(S.indptr, S.indices, S.data)
+        assert factor is not None and factor.positive == m
+        assert factor.smallest >= S.diagonal().min() * 1e-12
+        b = rng.standard_normal(m)
+        expected = np.linalg.solve(S.toarray(), b)
+        assert np.abs(factor.solve(b) - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
+        # Entries above the diagonal are not read: the lower triangle alone gives the same.
+        lower = spa.tril(S, format="csc")
+        again = analysis.factor(lower.indptr, lower.indices, lower.data)
+        assert np.array_equal(again.solve(b), factor.solve(b))
+
+
+def test_supernodes_group_columns_with_nested_rows():
+    # A dense block factors as one supernode; a diagonal matrix as one per column.
+    assert _supernodal(spa.csc_matrix(np.ones((30, 30)) + 30.0 * np.eye(30))).supernodes == 1
+    assert _supernodal(spa.eye(30, format="csc")).supernodes == 30
+
+
+def test_supernodal_refuses_indefinite_matrices_and_outside_patterns():
+    indefinite = spa.csc_matrix(np.array([[1.0, 2.0], [2.0, 1.0]]))
+    analysis = _supernodal(indefinite)
+    assert analysis.factor(indefinite.indptr, indefinite.indices, indefinite.data) is None
+    diagonal = _supernodal(spa.eye(3, format="csc"))
+    full = spa.csc_matrix(np.array([[2.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="analysed pattern"):
+        diagonal.factor(full.indptr, full.indices, full.data)
+    factor = diagonal.factor(*_triangle(spa.csc_matrix(2.0 * spa.eye(3))))
+    assert np.abs(factor.solve(np.ones(3)) - 0.5).max() <= 1e-15
+    with pytest.raises(ValueError, match="entries"):
+        factor.solve(np.ones(2))
+
+
+def test_sparse_schur_takes_supernodes_where_columns_are_long(monkeypatch):
+    """A 2-D grid's rows (CONT-like): S's factor has long columns, the supernodal
+    Cholesky takes it, with SuperLU's steps and singular verdicts."""
+    k = 40
+    T = spa.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(k, k))
+    grid = spa.kron(T, spa.eye(k)) + spa.kron(spa.eye(k), T)
+    A = spa.csc_matrix(spa.hstack([grid, spa.eye(k * k)]))  # a control per row
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0.5, 2.0, A.shape[1])
+    g = rng.standard_normal(A.shape[0])
+    _sparse_schur._ORDERS.clear()
+    try:
+        plan = sparse_gram_plan(A)
+        assert isinstance(plan.symbolic, _sparse_ldl.SupernodalCholesky)
+        supernodal = sparse_gram(plan, w).factor().newton_step(g)
+        monkeypatch.setattr(_sparse_schur, "SymbolicLDL", None)
+        _sparse_schur._ORDERS.clear()
+        plan = sparse_gram_plan(A)
+        assert plan.symbolic is None
+        reference = sparse_gram(plan, w).factor().newton_step(g)
+        assert np.abs(supernodal - reference).max() <= 1e-9 * (1.0 + np.abs(reference).max())
+    finally:
+        _sparse_schur._ORDERS.clear()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 60),
+    m=st.integers(0, 40),
+    density=st.floats(0.0, 0.3),
+)
+def test_supernodal_ldl_of_quasi_definite_matrices_matches_dense(seed, n, m, density):
+    K = quasi_definite(seed, n, m, density)
+    factor = _supernodal(K).factor(K.indptr, K.indices, K.data, ldl=True)
+    assert factor is not None and factor.positive == n  # inertia (n, m)
+    b = np.random.default_rng(seed).standard_normal(n + m)
+    expected = np.linalg.solve(K.toarray(), b)
+    assert np.abs(factor.solve(b) - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
+    singular = spa.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))
+    assert _supernodal(singular).factor(*_triangle(singular), ldl=True) is None
+
+
+def test_supernodal_ldl_of_a_wide_dense_panel():
+    # One supernode of 130 columns: its diagonal block factored in blocks.
+    rng = np.random.default_rng(5)
+    B = rng.standard_normal((90, 90))
+    A = rng.standard_normal((40, 90))
+    K = spa.csc_matrix(np.block([[B @ B.T + np.eye(90), A.T], [A, -np.eye(40)]]))
+    analysis = _supernodal(K)
+    assert analysis.supernodes == 1
+    factor = analysis.factor(K.indptr, K.indices, K.data, ldl=True)
+    assert factor.positive == 90
+    b = rng.standard_normal(130)
+    expected = np.linalg.solve(K.toarray(), b)
+    assert np.abs(factor.solve(b) - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
+
+
+def test_relaxed_supernodes_merge_a_chain_and_solve_it():
+    # A tridiagonal matrix: no two columns share their rows (no fundamental
+    # supernode wider than one column), but each column's parent is the next
+    # one, so relaxed supernodes of up to 16 columns form, explicit zeros inside.
+    m = 200
+    S = spa.diags([-1.0, 4.0, -1.0], [-1, 0, 1], shape=(m, m), format="csc")
+    analysis = _supernodal(S)
+    assert analysis.supernodes <= m // 8
+    b = np.random.default_rng(1).standard_normal(m)
+    for ldl in (False, True):
+        x = analysis.factor(S.indptr, S.indices, S.data, ldl).solve(b)
+        assert np.abs(S @ x - b).max() <= 1e-13
