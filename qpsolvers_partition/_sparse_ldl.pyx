@@ -25,7 +25,7 @@ space does (``LDLFactor.ends``).
 """
 
 from libc.math cimport INFINITY
-from scipy.linalg.cython_blas cimport dgemm, dtrsm
+from scipy.linalg.cython_blas cimport dgemm, dgemv, dtrsm, dtrsv
 from scipy.linalg.cython_lapack cimport dpotrf
 
 import numpy as np
@@ -104,6 +104,42 @@ cdef class SymbolicLDL:
         """sum_j |L_j|^2 over the columns of L: the factorisation's arithmetic."""
         counts = np.diff(np.asarray(self.Lp)).astype(float)
         return float(counts @ counts)
+
+    def postorder(self):
+        """A postorder of the elimination tree: each subtree's columns consecutive.
+
+        Reordering the matrix by it changes neither L's fill nor its column
+        counts, and puts a column's last child just before it, where
+        :class:`SupernodalCholesky` can merge the two into one panel.
+        """
+        cdef Py_ssize_t n = self.n, j, k = 0, top, node, child
+        cdef Py_ssize_t[::1] head = np.full(n, -1, dtype=np.intp)
+        cdef Py_ssize_t[::1] nxt = np.full(n, -1, dtype=np.intp)
+        cdef Py_ssize_t[::1] stack = np.empty(max(n, 1), dtype=np.intp)
+        out = np.empty(n, dtype=np.intp)
+        cdef Py_ssize_t[::1] post = out
+        # Children lists in decreasing order, so that each is visited rising.
+        for j in range(n - 1, -1, -1):
+            if self.parent[j] != -1:
+                nxt[j] = head[self.parent[j]]
+                head[self.parent[j]] = j
+        for j in range(n):
+            if self.parent[j] != -1:
+                continue
+            top = 0
+            stack[0] = j
+            while top >= 0:
+                node = stack[top]
+                child = head[node]
+                if child == -1:
+                    post[k] = node
+                    k += 1
+                    top -= 1
+                else:
+                    head[node] = nxt[child]
+                    top += 1
+                    stack[top] = child
+        return out
 
     @property
     def supernodal(self) -> bool:
@@ -313,7 +349,7 @@ cdef class SupernodalCholesky:
     entries above the diagonal are ignored) whose pattern lies inside it.
     """
 
-    cdef Py_ssize_t n, ns, work, scaled, widest
+    cdef Py_ssize_t n, ns, work, scaled, widest, below
     cdef Py_ssize_t[::1] start, rows_ptr, rows, x_ptr, owner
 
     def __init__(self, SymbolicLDL symbolic, indptr, indices):
@@ -379,6 +415,7 @@ cdef class SupernodalCholesky:
         self.work = int((below.astype(np.int64) ** 2).max(initial=0))
         self.scaled = int((below.astype(np.int64) * widths).max(initial=0))
         self.widest = int(widths.max(initial=0))
+        self.below = int(below.max(initial=0))
 
     @property
     def supernodes(self) -> int:
@@ -398,7 +435,7 @@ cdef class SupernodalCholesky:
         if Ax.shape[0] < Ap[self.n]:
             raise ValueError("data has fewer entries than indices")
         cdef CholeskyFactor out = CholeskyFactor.__new__(CholeskyFactor)
-        out.n, out.ns = self.n, self.ns
+        out.n, out.ns, out.below = self.n, self.ns, self.below
         out.start, out.rows_ptr, out.rows, out.x_ptr = self.start, self.rows_ptr, self.rows, self.x_ptr
         out.X = np.zeros(self.x_ptr[self.ns], dtype=np.double)
         out.D = np.ones(self.n if ldl else 0, dtype=np.double)
@@ -530,6 +567,9 @@ cdef class SupernodalCholesky:
 # rest of the panel updated by one matrix product per block.
 cdef enum:
     PANEL_BLOCK = 32
+# Columns from which a panel's triangular solves go through BLAS.
+cdef enum:
+    BLAS_SOLVE_FROM = 8
 
 
 cdef bint _ldl_panel(double* X, int w, int nr, double* D, double* W) noexcept nogil:
@@ -575,7 +615,7 @@ cdef bint _ldl_panel(double* X, int w, int nr, double* D, double* W) noexcept no
 cdef class CholeskyFactor:
     """L L' (or L D L') from :meth:`SupernodalCholesky.factor` (a dense panel per supernode)."""
 
-    cdef Py_ssize_t n, ns
+    cdef Py_ssize_t n, ns, below
     cdef Py_ssize_t[::1] start, rows_ptr, rows, x_ptr
     cdef double[::1] X, D
     cdef bint ldl
@@ -589,23 +629,35 @@ cdef class CholeskyFactor:
         cdef double[::1] xv = x
         if xv.shape[0] != self.n:
             raise ValueError(f"b has {xv.shape[0]} entries, the matrix {self.n} rows")
+        cdef double[::1] tmp = np.empty(max(self.below, 1), dtype=np.double)
         if self.n:
             with nogil:
-                self._solve(&xv[0])
+                self._solve(&xv[0], &tmp[0])
         return x
 
-    cdef void _solve(self, double* x) noexcept nogil:
-        # Column by column through each panel (plain loops: most panels are
-        # a column or two wide, where a BLAS call costs more than its work).
-        cdef Py_ssize_t J, f, r0, i, c, w, nr
-        cdef double v
+    cdef void _solve(self, double* x, double* tmp) noexcept nogil:
+        # Panels of BLAS_SOLVE_FROM columns or more by BLAS-2 (dtrsv, dgemv);
+        # narrower ones, most of them, by plain loops: a BLAS call costs more
+        # than a column's work.
+        cdef Py_ssize_t J, f, r0, i, c
+        cdef int w, nr, below, inc = 1
+        cdef double v, one = 1.0, zero = 0.0, minus = -1.0
         cdef double* X
+        cdef char* diag = b"U" if self.ldl else b"N"
         for J in range(self.ns):
             f = self.start[J]
-            w = self.start[J + 1] - f
+            w = <int>(self.start[J + 1] - f)
             r0 = self.rows_ptr[J]
-            nr = self.rows_ptr[J + 1] - r0
+            nr = <int>(self.rows_ptr[J + 1] - r0)
             X = &self.X[self.x_ptr[J]]
+            below = nr - w
+            if w >= BLAS_SOLVE_FROM:
+                dtrsv(b"L", b"N", diag, &w, X, &nr, &x[f], &inc)
+                if below > 0:
+                    dgemv(b"N", &below, &w, &one, &X[w], &nr, &x[f], &inc, &zero, tmp, &inc)
+                    for i in range(below):
+                        x[self.rows[r0 + w + i]] -= tmp[i]
+                continue
             for c in range(w):
                 v = x[f + c] if self.ldl else x[f + c] / X[c + c * nr]
                 x[f + c] = v
@@ -617,10 +669,18 @@ cdef class CholeskyFactor:
                 x[i] /= self.D[i]
         for J in range(self.ns - 1, -1, -1):
             f = self.start[J]
-            w = self.start[J + 1] - f
+            w = <int>(self.start[J + 1] - f)
             r0 = self.rows_ptr[J]
-            nr = self.rows_ptr[J + 1] - r0
+            nr = <int>(self.rows_ptr[J + 1] - r0)
             X = &self.X[self.x_ptr[J]]
+            below = nr - w
+            if w >= BLAS_SOLVE_FROM:
+                if below > 0:
+                    for i in range(below):
+                        tmp[i] = x[self.rows[r0 + w + i]]
+                    dgemv(b"T", &below, &w, &minus, &X[w], &nr, tmp, &inc, &one, &x[f], &inc)
+                dtrsv(b"L", b"T", diag, &w, X, &nr, &x[f], &inc)
+                continue
             for c in range(w - 1, -1, -1):
                 v = x[f + c]
                 for i in range(c + 1, nr):

@@ -194,13 +194,23 @@ def symmetric_analysis(pattern: spa.csc_matrix) -> tuple:
     order = np.empty(m, dtype=int)
     order[perm] = np.arange(m)
     if SymbolicLDL is not None:
-        triangle = spa.triu(pattern[order][:, order], format="csc")
-        triangle.sort_indices()
+        triangle = _triangle(pattern, order)
         analysis = SymbolicLDL(triangle.indptr, triangle.indices)
         flops = analysis.flops + 2.0 * analysis.nnz + m
         if analysis.supernodal:
-            analysis = SupernodalCholesky(analysis, triangle.indptr, triangle.indices)
+            # The same fill in the tree's postorder, where supernodes merge.
+            order = order[analysis.postorder()]
+            triangle = _triangle(pattern, order)
+            symbolic = SymbolicLDL(triangle.indptr, triangle.indices)
+            analysis = SupernodalCholesky(symbolic, triangle.indptr, triangle.indices)
     return order, analysis, flops
+
+
+def _triangle(pattern: spa.csc_matrix, order: np.ndarray) -> spa.csc_matrix:
+    """The upper triangle of the pattern in ``order``, sorted."""
+    triangle = spa.triu(pattern[order][:, order], format="csc")
+    triangle.sort_indices()
+    return triangle
 
 
 def factor_in_order(M: spa.csc_matrix, order: np.ndarray, analysis, ldl: bool):

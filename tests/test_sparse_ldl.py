@@ -362,3 +362,18 @@ def test_relaxed_supernodes_merge_a_chain_and_solve_it():
     for ldl in (False, True):
         x = analysis.factor(S.indptr, S.indices, S.data, ldl).solve(b)
         assert np.abs(S @ x - b).max() <= 1e-13
+
+
+def test_a_postorder_keeps_the_fill_and_puts_children_before_parents():
+    m = 300
+    B = spa.random(m, m, 0.01, random_state=2)
+    S = upper(spa.csc_matrix(B @ B.T + spa.eye(m)))
+    symbolic = _sparse_ldl.SymbolicLDL(S.indptr, S.indices)
+    post = symbolic.postorder()
+    assert np.array_equal(np.sort(post), np.arange(m))
+    permuted = upper(spa.csc_matrix(B @ B.T + spa.eye(m))[post][:, post])
+    again = _sparse_ldl.SymbolicLDL(permuted.indptr, permuted.indices)
+    assert again.nnz == symbolic.nnz and again.flops == symbolic.flops
+    # Each subtree's columns are now consecutive and end at its root: the
+    # reordered tree is its own postorder.
+    assert np.array_equal(again.postorder(), np.arange(m))
