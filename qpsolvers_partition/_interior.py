@@ -86,10 +86,8 @@ FARKAS_MAX_FREE = 2000
 FARKAS_SHIFT = 1e-14
 # Entries of a diverging x, relative to its largest, taken as noise in its ray.
 RAY_NOISE = 1e-8
-# Weight of a fixed variable in the polish's factorisation (``_partition_inverse``),
-# relative to the largest curvature, as 1 / REGULARISATION is.
-FIXED_WEIGHT = 1.0
-# A polish's residual above tol up to which it is retried that way.
+# A polish's residual above tol up to which it is retried on the method's
+# own factorisation (``_partition_inverse``).
 NEAR_MISS = 1e-6
 # The closest iterate's residual below which a crossover is tried from it.
 CROSSOVER_BELOW = 1e-4
@@ -334,12 +332,13 @@ def _partition_inverse(s: _Scaled, system, reg: float, part: Partition):
     """r -> K^-1 r for the original problem's KKT matrix on ``part``, roughly, or None.
 
     The Newton system factored with weight ``reg`` on the free variables and
-    ``FIXED_WEIGHT`` on the fixed ones, which leave it: the partition's
-    matrix regularised by ``reg``, in the scaled variables (hence the
-    scaling of r and of the answer by D and E). The next step factors the
-    system again with its own weights.
+    ``reg / REGULARISATION**2`` (1e9 times the largest curvature) on the
+    fixed ones, which leave it: the partition's matrix regularised by
+    ``reg``, in the scaled variables (hence the scaling of r and of the
+    answer by D and E). The next step factors the system again with its own
+    weights.
     """
-    weights = np.where(part.free, 0.0, FIXED_WEIGHT * reg / REGULARISATION**2)
+    weights = np.where(part.free, 0.0, reg / REGULARISATION**2)
     if not _factor(s, system, reg, weights):
         return None
     scale = np.concatenate([s.D, s.E])

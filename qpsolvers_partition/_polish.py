@@ -57,12 +57,11 @@ def polish_preconditioned(
 
     ``approximate_inverse`` maps a residual of the whole KKT system (n + m,
     zero on the fixed variables) to a correction; the interior point
-    method's factorisation with the partition's weights is one (a
-    factorisation in an order and analysis it already has, where
-    :func:`polish` factors the partition's matrix afresh: QGROW22, two LUs
-    of 10 ms against one L D L' of 0.7 ms). The answer passes the same
-    refinement test as :func:`polish`'s and must lie in the box; None
-    otherwise, and the caller falls back on :func:`polish`.
+    method's factorisation with the partition's weights is one
+    (``_interior._partition_inverse``: a factorisation in the order and
+    analysis it already has, its own rounding, not the fresh factor's of
+    :func:`polish`). The answer passes the same refinement test as
+    :func:`polish`'s and must lie in the box; None otherwise.
     """
     free = part.free
     index = np.flatnonzero(free)
