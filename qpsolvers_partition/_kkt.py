@@ -473,9 +473,13 @@ def _regularised_solvers(K, shift: np.ndarray, dense: bool):
 def _sparse_schur_solvers(h: np.ndarray, A_F, c: float):
     """(solve with [[diag(h), A_F'], [A_F, -c I]], ROWWISE_TOL), by the L D L' of S + c I.
 
-    S = A_F diag(1/h) A_F'. Nothing when S is dense or SuperLU leaves the
-    diagonal. The rowwise test is the dense Schur polish's
-    (``solve_augmented``): S loses rows of A x = b beside large multipliers.
+    S = A_F diag(1/h) A_F', on the dual iteration's plan of a sparse S (its
+    order and compiled factorisations). Nothing when S is dense, when its
+    factor would cost a dense one's (no plan: until session 21 SuperLU
+    tried it below ``SCHUR_POLISH_MAX_FILL``), or when a pivot is not
+    positive: K's factorisations follow. The rowwise test is the dense Schur
+    polish's (``solve_augmented``): S loses rows of A x = b beside large
+    multipliers.
     """
     from ._sparse_schur import ldl, sparse_gram, sparse_gram_plan  # (it imports this module)
 

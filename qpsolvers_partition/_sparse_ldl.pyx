@@ -236,7 +236,7 @@ cdef class SymbolicLDL:
                 d -= yc * lkc
                 ends[c] = end + 1
                 values[c] = 0.0
-            if d == 0.0:
+            if d == 0.0 or d != d:  # a zero pivot, or NaN
                 return 0
             if d > 0.0:
                 out.positive += 1
@@ -398,7 +398,7 @@ cdef class SupernodalCholesky:
                 mark[k] = k
                 for p in range(Ap[k], Ap[k + 1]):
                     i = Ai[p]
-                    while i < k and mark[i] != k:
+                    while i != -1 and i < k and mark[i] != k:
                         mark[i] = k
                         s = self.owner[i]
                         if last[s] != k:
@@ -409,13 +409,19 @@ cdef class SupernodalCholesky:
                                 self.rows[fill[s]] = k
                                 fill[s] += 1
                         i = parent[i]
+                    if i == -1 or i > k:  # the walk left the tree: another pattern's analysis
+                        raise ValueError("the analysis does not match this pattern")
         widths = np.diff(np.asarray(self.start))
         self.x_ptr = np.concatenate([[0], np.cumsum(sizes_array * widths)]).astype(np.intp)
         below = sizes_array - widths
-        self.work = int((below.astype(np.int64) ** 2).max(initial=0))
-        self.scaled = int((below.astype(np.int64) * widths).max(initial=0))
         self.widest = int(widths.max(initial=0))
         self.below = int(below.max(initial=0))
+        # An update from K to J is (K's rows from J down) x (K's rows in J's
+        # columns, at most J's width): below_K x min(below_K, widest), not
+        # below_K^2 (a dense column of 20,000 rows: 3.2 GB).
+        inside = np.minimum(below, self.widest).astype(np.int64)
+        self.work = int((below.astype(np.int64) * inside).max(initial=0))
+        self.scaled = int((inside * widths).max(initial=0))
 
     @property
     def supernodes(self) -> int:
@@ -545,16 +551,15 @@ cdef class SupernodalCholesky:
                     if pivot < out.smallest:
                         out.smallest = pivot
             else:
-                dpotrf(b"L", &w, X, &nr, &info)
-                if info != 0:
+                if not _cholesky_panel(X, w, nr):
                     return 0
                 for ii in range(w):
                     pivot = X[ii + ii * nr] * X[ii + ii * nr]
+                    if not pivot > 0.0:  # NaN: dpotrf does not refuse it
+                        return 0
                     if pivot < out.smallest:
                         out.smallest = pivot
                 out.positive += w
-                if below > 0:
-                    dtrsm(b"R", b"L", b"T", b"N", &below, &w, &one, X, &nr, &X[w], &nr)
             if below > 0:
                 position[J] = w
                 t = self.owner[self.rows[r0 + w]]
@@ -572,6 +577,41 @@ cdef enum:
     BLAS_SOLVE_FROM = 8
 
 
+# Columns per dpotrf call of a panel's Cholesky: OpenBLAS's dpotrf crashed on
+# a 20,000-column matrix here (8000 and, on one thread, 12,000 went through).
+cdef enum:
+    CHOLESKY_BLOCK = 256
+
+
+cdef bint _cholesky_panel(double* X, int w, int nr) noexcept nogil:
+    """L L' of a panel's diagonal block, and its rows below solved through.
+
+    Blocked right-looking: dpotrf on CHOLESKY_BLOCK columns, dtrsm for the
+    rows below them, dgemm for the rest of the panel. False when the block
+    is not positive definite.
+    """
+    cdef Py_ssize_t b0 = 0, b1
+    cdef int nb, rows, cols, info
+    cdef double one = 1.0, minus = -1.0
+    while b0 < w:
+        b1 = min(b0 + CHOLESKY_BLOCK, w)
+        nb = <int>(b1 - b0)
+        dpotrf(b"L", &nb, &X[b0 + b0 * nr], &nr, &info)
+        if info != 0:
+            return False
+        rows = <int>(nr - b1)
+        if rows > 0:
+            dtrsm(b"R", b"L", b"T", b"N", &rows, &nb, &one, &X[b0 + b0 * nr], &nr,
+                  &X[b1 + b0 * nr], &nr)
+        cols = <int>(w - b1)
+        if cols > 0:
+            # X[b1:, b1:w] -= L[b1:, b0:b1] L[b1:w, b0:b1]'
+            dgemm(b"N", b"T", &rows, &cols, &nb, &minus, &X[b1 + b0 * nr], &nr,
+                  &X[b1 + b0 * nr], &nr, &one, &X[b1 + b1 * nr], &nr)
+        b0 = b1
+    return True
+
+
 cdef bint _ldl_panel(double* X, int w, int nr, double* D, double* W) noexcept nogil:
     """L D L' of a panel's diagonal block, and its rows below divided through.
 
@@ -587,7 +627,7 @@ cdef bint _ldl_panel(double* X, int w, int nr, double* D, double* W) noexcept no
         b1 = min(b0 + PANEL_BLOCK, w)
         for j in range(b0, b1):
             d = X[j + j * nr]
-            if d == 0.0:
+            if d == 0.0 or d != d:
                 return False
             D[j] = d
             X[j + j * nr] = 1.0

@@ -377,3 +377,36 @@ def test_a_postorder_keeps_the_fill_and_puts_children_before_parents():
     # Each subtree's columns are now consecutive and end at its root: the
     # reordered tree is its own postorder.
     assert np.array_equal(again.postorder(), np.arange(m))
+
+
+def test_an_analysis_of_another_pattern_is_refused():
+    # A review's reproducer: the walks up the diagonal pattern's (empty) tree
+    # left it and wrote out of bounds.
+    diagonal = spa.eye(3, format="csc")
+    symbolic = _sparse_ldl.SymbolicLDL(diagonal.indptr, diagonal.indices)
+    full = upper(spa.csc_matrix(np.ones((3, 3)) + 3.0 * np.eye(3)))
+    with pytest.raises(ValueError, match="analysis"):
+        _sparse_ldl.SupernodalCholesky(symbolic, full.indptr, full.indices)
+
+
+def test_nan_pivots_give_no_factor():
+    # dpotrf lets a NaN pivot through; neither kernel may return a factor of NaNs.
+    M = spa.csc_matrix(np.array([[np.nan, 1.0], [1.0, 4.0]]))
+    U = upper(M)
+    assert _supernodal(M).factor(M.indptr, M.indices, M.data) is None
+    assert _supernodal(M).factor(M.indptr, M.indices, M.data, ldl=True) is None
+    assert _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(*_triangle(U)) is None
+
+
+def test_a_panel_wider_than_a_cholesky_block():
+    # 300 columns in one supernode: dpotrf on blocks of 256 (OpenBLAS's own
+    # dpotrf crashed on a 20,000-column matrix here), the rest by dtrsm and dgemm.
+    rng = np.random.default_rng(7)
+    B = rng.standard_normal((300, 300))
+    S = spa.csc_matrix(B @ B.T + 300.0 * np.eye(300))
+    analysis = _supernodal(S)
+    assert analysis.supernodes == 1
+    factor = analysis.factor(S.indptr, S.indices, S.data)
+    b = rng.standard_normal(300)
+    expected = np.linalg.solve(S.toarray(), b)
+    assert np.abs(factor.solve(b) - expected).max() <= 1e-10 * np.abs(expected).max()
