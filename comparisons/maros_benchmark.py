@@ -14,6 +14,8 @@ A solve succeeds when qpsolvers' primal residual, dual
 residual and duality gap are each <= 1e-9 (absolute), as in qpbenchmark's
 "high accuracy" settings. The summary gives success counts and the shifted
 geometric mean of the runtimes (shift 10 s, failures charged the time limit).
+A failed cell reads ``F r`` (an answer whose largest residual r misses
+1e-9), ``T`` (the time limit) or ``N`` (no answer).
 """
 
 from __future__ import annotations
@@ -139,6 +141,19 @@ def run_one(problem, solver: str, time_limit: float, worker: Worker | None = Non
     return dict(time=elapsed, success=success, residuals=residuals, status=status)
 
 
+def failure(out: dict) -> str:
+    """A failed solve's cell: ``F r`` for an answer whose largest residual r misses the
+    tolerance (as qpbenchmark's tables), ``T`` for the time limit, ``N`` for no answer."""
+    largest = max(out.get("residuals", (np.inf,)))
+    if out["status"] == "skipped":
+        return "skipped"
+    if np.isfinite(largest) and largest > TOLERANCE:
+        return f"F {largest:.0e}"
+    if out["status"] == "time limit" or np.isfinite(largest):  # killed, or found too late
+        return "T"
+    return "N"
+
+
 def run_warm_up(problem, solver: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -182,7 +197,7 @@ def main(argv=None) -> None:
                 out = run_one(bench.problem, solver, args.time_limit, workers[solver])
             ok = out["success"]
             charged[solver].append(out["time"] if ok else args.time_limit)
-            cells.append(f"{out['time']:9.3f}s" if ok else f"{'fail':>10}")
+            cells.append(f"{out['time']:9.3f}s" if ok else f"{failure(out):>10}")
         print(f"{bench.name:9} {bench.n:6d} " + "  ".join(cells), flush=True)
     for worker in workers.values():
         if worker is not None:

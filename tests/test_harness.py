@@ -332,3 +332,12 @@ def test_the_maros_benchmark_runs_in_workers_and_in_fresh_children(capsys):
         maros_benchmark.main(["--max-n", "5", "--solvers", "partition", *flags])
         out = capsys.readouterr().out
         assert "partition     4/4" in out
+
+
+def test_a_maros_failure_says_why():
+    from comparisons.maros_benchmark import failure
+
+    assert failure(dict(time=1.0, status="optimal", residuals=(1e-15, 1e-12, 1.9e-9))) == "F 2e-09"
+    assert failure(dict(time=np.inf, status="time limit", residuals=(np.inf,) * 3)) == "T"
+    assert failure(dict(time=12.0, status="optimal", residuals=(1e-15,) * 3)) == "T"
+    assert failure(dict(time=1.0, status="stalled", residuals=(np.inf,) * 3)) == "N"
