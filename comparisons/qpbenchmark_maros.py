@@ -73,7 +73,7 @@ except ImportError:
 
 import qpsolvers_partition  # noqa: E402  (registers "partition" with qpsolvers)
 
-from .maros_benchmark import run_in_child  # noqa: E402
+from .maros_benchmark import Worker  # noqa: E402
 
 PARTITION = qpsolvers_partition.NAME
 DATA_DIR = Path(__file__).resolve().parent / "data" / "maros"
@@ -298,19 +298,26 @@ def _timed_solve(problem, solver: str, kwargs: dict) -> tuple:
 
 
 def hard_limited_solve(seconds: float):
-    """qpbenchmark's ``time_solve_problem``, in a forked child killed after ``seconds``.
+    """qpbenchmark's ``time_solve_problem``, in a worker process killed after ``seconds``.
 
-    The child times the solve exactly as qpbenchmark does. A killed or
-    crashed solve returns an empty solution (``found`` False), which
-    qpbenchmark records as a failure charged the time limit.
+    One worker per solver, forked at its first solve and reused for the
+    next (qpbenchmark runs every solve in its own process; a fresh child per
+    solve charged each one its copy-on-write page copies, see
+    ``maros_benchmark``), replaced after a kill. The worker times the solve
+    exactly as qpbenchmark does. A killed or crashed solve returns an empty
+    solution (``found`` False), which qpbenchmark records as a failure
+    charged the time limit. ``solve.workers`` holds the workers, for
+    :func:`hard_limit` to close.
     """
+    workers: dict = {}
 
     def solve(problem, solver: str, **kwargs):
         start = time.perf_counter()
         solution = qpsolvers.Solution(problem)
+        worker = workers.setdefault(solver, Worker(_timed_solve))
         try:
             runtime, solution.found, solution.x, solution.y, solution.z, solution.z_box = (
-                run_in_child(_timed_solve, (problem, solver, kwargs), seconds)
+                worker.call((problem, solver, kwargs), seconds)
             )
         except (TimeoutError, EOFError):  # killed here, or the solver crashed
             runtime = time.perf_counter() - start
@@ -323,6 +330,7 @@ def hard_limited_solve(seconds: float):
             )
         return solution, runtime
 
+    solve.workers = workers
     return solve
 
 
@@ -335,11 +343,14 @@ def hard_limit(seconds: float | None):
     # The package attribute ``qpbenchmark.run`` is the function: fetch the module.
     runner = importlib.import_module("qpbenchmark.run")
     original = runner.time_solve_problem
-    runner.time_solve_problem = hard_limited_solve(seconds)
+    solve = hard_limited_solve(seconds)
+    runner.time_solve_problem = solve
     try:
         yield
     finally:
         runner.time_solve_problem = original
+        for worker in solve.workers.values():
+            worker.close()
 
 
 def results_path(settings: tuple[str, ...], dense: bool, out: Path = RESULTS_DIR) -> Path:

@@ -146,7 +146,8 @@ def test_dense_subset(recipe):
     assert max(problem.q.size for problem in problems) <= recipe.DENSE_MAX
 
 
-def test_run_and_report_on_two_problems(recipe, tmp_path):
+@pytest.mark.parametrize("hard_limit", [[], ["--hard-limit", "60"]])
+def test_run_and_report_on_two_problems(recipe, tmp_path, hard_limit):
     from comparisons.corpora import maros
 
     data = tmp_path / "data"
@@ -155,7 +156,8 @@ def test_run_and_report_on_two_problems(recipe, tmp_path):
         shutil.copy(maros.DATA_DIR / f"{name}.mat", data)
     csv = tmp_path / "out.csv"
     argv = ["run", "--data-dir", str(data), "--solvers", "partition", "--results", str(csv)]
-    assert recipe.main(argv) == 0
+    # With a hard limit every solve runs in the solver's worker process.
+    assert recipe.main(argv + hard_limit) == 0
     import pandas
 
     df = pandas.read_csv(csv)
