@@ -22,6 +22,14 @@ root), so walking the analysed tree finds every nonzero of a row, in an
 order in which each column is complete before it is used; the entries
 found in excess are zeros. Columns of L then end before their reserved
 space does (``LDLFactor.ends``).
+
+Where the columns of L are long (``SymbolicLDL.supernodal``), the row-by-row
+loop moves one entry at a time while the work is dense: there
+``SupernodalCholesky`` (built from the same analysis) groups columns into
+relaxed supernodes and factors dense panels with BLAS-3 (a Cholesky for
+the positive definite Schur complements, an L D L' with diagonal pivots for
+quasi-definite K), for any matrix whose pattern lies inside the analysed
+one, as above.
 """
 
 from libc.math cimport INFINITY
