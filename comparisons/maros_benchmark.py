@@ -29,6 +29,7 @@ import numpy as np
 import qpsolvers
 
 from .corpora import maros
+from .exact_gap import exact_gap
 from .solvers import DEFAULT, HIGH, SETTINGS, prepare, select, settings_for, skip_reason
 
 TOLERANCE = 1e-9
@@ -107,38 +108,56 @@ def _serve(conn, function) -> None:
         conn.send(function(*args))
 
 
-def _solve(problem, solver: str, kwargs: dict) -> tuple:
+def _solve(problem, solver: str, kwargs: dict, exact: bool = False) -> tuple:
     warnings.simplefilter("ignore")
     try:
         start = time.perf_counter()
         sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
         elapsed = time.perf_counter() - start
+        gap = np.inf
         if sol.found and sol.x is not None:
             residuals = (sol.primal_residual(), sol.dual_residual(), sol.duality_gap())
+            gap = exact_gap(problem, sol) if exact else np.nan  # after the clock
         else:
             residuals = (np.inf, np.inf, np.inf)
         status = str(sol.extras.get("status", "found" if sol.found else "not found"))
-        return elapsed, bool(sol.found), residuals, status
+        return elapsed, bool(sol.found), residuals, status, gap
     except Exception as exc:  # a crash is a failure, reported by name
-        return np.inf, False, (np.inf,) * 3, f"{type(exc).__name__}: {exc}"[:80]
+        return np.inf, False, (np.inf,) * 3, f"{type(exc).__name__}: {exc}"[:80], np.inf
 
 
-def run_one(problem, solver: str, time_limit: float, worker: Worker | None = None) -> dict:
-    """Solve in ``worker`` (or a child process of its own); returns time, success and residuals."""
+def run_one(
+    problem, solver: str, time_limit: float, worker: Worker | None = None, exact: bool = False
+) -> dict:
+    """Solve in ``worker`` (or a child process of its own); returns time, success and residuals.
+
+    With ``exact``, also the duality gap of the returned doubles summed
+    exactly (``exact_gap``) and the success it gives in place of qpsolvers'
+    floating-point gap (``exact_success``).
+    """
     label = DEFAULT if solver == "partition" else HIGH
     kwargs = settings_for(solver, label, time_limit)
-    args = (prepare(problem, solver), solver, kwargs)
+    args = (prepare(problem, solver), solver, kwargs, exact)
     try:
         if worker is None:
-            elapsed, found, residuals, status = run_in_child(_solve, args, time_limit + 1.0)
+            elapsed, found, residuals, status, gap = run_in_child(_solve, args, time_limit + 1.0)
         else:
-            elapsed, found, residuals, status = worker.call(args, time_limit + 1.0)
+            elapsed, found, residuals, status, gap = worker.call(args, time_limit + 1.0)
     except TimeoutError:
-        elapsed, found, residuals, status = np.inf, False, (np.inf,) * 3, "time limit"
+        elapsed, found, residuals, status, gap = np.inf, False, (np.inf,) * 3, "time limit", np.inf
     except EOFError:
-        elapsed, found, residuals, status = np.inf, False, (np.inf,) * 3, "crashed"
-    success = found and max(residuals) <= TOLERANCE and elapsed <= time_limit
-    return dict(time=elapsed, success=success, residuals=residuals, status=status)
+        elapsed, found, residuals, status, gap = np.inf, False, (np.inf,) * 3, "crashed", np.inf
+    in_time = found and elapsed <= time_limit
+    success = in_time and max(residuals) <= TOLERANCE
+    exact_success = in_time and max(residuals[0], residuals[1], gap) <= TOLERANCE
+    return dict(
+        time=elapsed,
+        success=success,
+        residuals=residuals,
+        status=status,
+        exact_gap=gap,
+        exact_success=exact_success,
+    )
 
 
 def failure(out: dict) -> str:
@@ -176,6 +195,11 @@ def main(argv=None) -> None:
     parser.add_argument(
         "--fork-each", action="store_true", help="a fresh child process for every solve"
     )
+    parser.add_argument(
+        "--exact-gap",
+        action="store_true",
+        help="also count successes with the duality gap of the returned doubles summed exactly",
+    )
     args = parser.parse_args(argv)
     requested = args.solvers.split(",") if args.solvers else ["partition"] + PEERS
     solvers = [s for s in select(requested) if s in SETTINGS]
@@ -188,13 +212,17 @@ def main(argv=None) -> None:
     print(f"{len(problems)} problems with n <= {args.max_n}, time limit {args.time_limit} s")
     print("problem   n      " + "  ".join(f"{s:>10}" for s in solvers))
     charged = {s: [] for s in solvers}
+    exact_wins = dict.fromkeys(solvers, 0)
     for bench in problems:
         cells = []
         for solver in solvers:
             if skip_reason(solver, bench.n):
                 out = dict(time=np.inf, success=False, status="skipped")
             else:
-                out = run_one(bench.problem, solver, args.time_limit, workers[solver])
+                out = run_one(
+                    bench.problem, solver, args.time_limit, workers[solver], args.exact_gap
+                )
+            exact_wins[solver] += bool(out.get("exact_success", False))
             ok = out["success"]
             charged[solver].append(out["time"] if ok else args.time_limit)
             cells.append(f"{out['time']:9.3f}s" if ok else f"{failure(out):>10}")
@@ -209,6 +237,12 @@ def main(argv=None) -> None:
     for s in solvers:
         wins = sum(t < args.time_limit for t in charged[s])
         print(f"{s:10} {wins:4d}/{len(problems):<4d} {means[s]:14.4f} {means[s] / best:14.2f}")
+    if args.exact_gap:
+        # qpsolvers' gap sums terms as large as the objective in floating point:
+        # at 1e7-1e8 its last place is 1e-9-3e-8, and a pass can be a rounding draw.
+        print("successes with the exact duality gap of the returned doubles:")
+        for s in solvers:
+            print(f"{s:10} {exact_wins[s]:4d}/{len(problems)}")
 
 
 if __name__ == "__main__":

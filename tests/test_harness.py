@@ -328,10 +328,21 @@ def test_a_maros_worker_serves_calls_in_turn_and_is_replaced_after_a_timeout():
 def test_the_maros_benchmark_runs_in_workers_and_in_fresh_children(capsys):
     from comparisons import maros_benchmark
 
-    for flags in ([], ["--fork-each"]):
+    for flags in ([], ["--fork-each"], ["--exact-gap"]):
         maros_benchmark.main(["--max-n", "5", "--solvers", "partition", *flags])
         out = capsys.readouterr().out
         assert "partition     4/4" in out
+        assert ("exact duality gap" in out) == ("--exact-gap" in flags)
+
+
+def test_run_one_reports_the_exact_gap():
+    from comparisons.maros_benchmark import run_one
+
+    # HS51's terms are small: its floating and exact gaps are both at rounding.
+    (bench,) = maros.load(max_n=5, names={"HS51"})
+    out = run_one(bench.problem, "partition", 10.0, exact=True)
+    assert out["success"] and out["exact_success"]
+    assert out["exact_gap"] <= 1e-12
 
 
 def test_a_maros_failure_says_why():
