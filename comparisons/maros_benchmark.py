@@ -38,27 +38,16 @@ PEERS = ["osqp", "clarabel", "proxqp", "piqp", "daqp", "highs"]
 
 
 def run_in_child(function, args: tuple, seconds: float):
-    """``function(*args)`` in a forked child process, killed after ``seconds``.
+    """``function(*args)`` in a forked child process of its own, killed after ``seconds``.
 
     Returns the result; raises TimeoutError when the child is killed, and
     EOFError when it died without a result (a crash of the solver).
     """
-    ctx = mp.get_context("fork")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_send_result, args=(child, function, args))
-    proc.start()
-    child.close()
+    worker = Worker(function)
     try:
-        if not parent.poll(seconds):
-            raise TimeoutError
-        return parent.recv()
+        return worker.call(args, seconds)
     finally:
-        proc.kill()
-        proc.join()
-
-
-def _send_result(conn, function, args: tuple) -> None:
-    conn.send(function(*args))
+        worker.close()
 
 
 class Worker:

@@ -16,7 +16,6 @@ either form.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -416,17 +415,18 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     # (positive definite), K's compiled L D L' (CONT-300's polish: 4e-12
     # refines to no solution, 4e-8 does, 0.4 s a factor against SuperLU's
     # 2.6 s), then SuperLU's.
+    compiled = not dense and K.shape[0] >= LDL_FIRST_MIN
     analysis: list = []  # the compiled factorisation's order and analysis, once
-    stages = [
-        *((lambda e=e: _sparse_schur_solvers(H_FF + e, A_F, e)) for e in epsilons if schur),
-        *(
-            (lambda e=e: _compiled_solvers(K, e * signs, analysis))
-            for e in epsilons
-            if not dense and K.shape[0] >= LDL_FIRST_MIN
-        ),
-        *((lambda e=e: _regularised_solvers(K, e * signs, dense)) for e in epsilons),
-    ]
-    for solve, rowwise_tol in itertools.chain.from_iterable(stage() for stage in stages):
+
+    def solvers():
+        for e in epsilons if schur else ():
+            yield from _sparse_schur_solvers(H_FF + e, A_F, e)
+        for e in epsilons if compiled else ():
+            yield from _compiled_solvers(K, e * signs, analysis)
+        for e in epsilons:
+            yield from _regularised_solvers(K, e * signs, dense)
+
+    for solve, rowwise_tol in solvers():
         best = refine(K, absK, solve, rhs, start, rowwise_tol)
         if best is not None:
             return best[:k], best[k:]
@@ -446,7 +446,7 @@ def _compiled_solvers(K, shift: np.ndarray, analysis: list):
     if not analysis:
         analysis.extend(symmetric_analysis(regularised)[:2])
     if analysis[1] is not None:
-        solve = factor_in_order(regularised, analysis[0], analysis[1], ldl=True)
+        solve = factor_in_order(regularised, analysis[0], analysis[1])
         if solve is not None:
             yield solve, np.inf
 

@@ -91,8 +91,7 @@ def polish_preconditioned(
         # division (QGROW7, QGROW22: the absolute gap of the terms of 1e8).
         cols, rows, a = slacks
         y[rows] = -qp.q[cols] / a
-        x[cols] = 0.0
-        x[cols] = (qp.b[rows] - np.asarray(qp.A[rows] @ x).ravel()) / a
+        _slacks_from_their_rows(x, qp.A[rows], qp.b[rows], cols, a)
     x = clip_to_box(x, qp.lb, qp.ub)
     return None if x is None else (x, y)
 
@@ -270,11 +269,16 @@ def _without_free_slacks(qp: BoxQP, x, part: Partition, y, augmented: bool, cols
     if solved is None:
         return None
     x, y_kept = solved
-    x[cols] = 0.0
-    x[cols] = (qp.b[rows] - np.asarray(A_rows @ x).ravel()) / a
+    _slacks_from_their_rows(x, A_rows, qp.b[rows], cols, a)
     y = np.empty(qp.m)
     y[keep], y[rows] = y_kept, y_rows
     return x, y
+
+
+def _slacks_from_their_rows(x: np.ndarray, A_rows, b_rows: np.ndarray, cols, a) -> None:
+    """Each free slack x_j = (b_r - the rest of row r at x) / a_j, in place."""
+    x[cols] = 0.0
+    x[cols] = (b_rows - np.asarray(A_rows @ x).ravel()) / a
 
 
 def _row_scale(absA) -> np.ndarray | None:

@@ -66,6 +66,14 @@ def _checked_pattern(indptr, indices, n: int, dtype):
     return np.ascontiguousarray(indptr, dtype=dtype), np.ascontiguousarray(used, dtype=dtype)
 
 
+def _right_hand_side(b, Py_ssize_t n):
+    """A copy of b to solve in place, refused unless it has n entries."""
+    x = np.array(b, dtype=np.double).ravel()
+    if x.shape[0] != n:
+        raise ValueError(f"b has {x.shape[0]} entries, the matrix {n} rows")
+    return x
+
+
 cdef class SymbolicLDL:
     """The elimination tree and column counts of L for an upper triangle's pattern.
 
@@ -266,10 +274,8 @@ cdef class LDLFactor:
 
     def solve(self, b):
         """(L D L')^-1 b."""
-        x = np.array(b, dtype=np.double).ravel()
+        x = _right_hand_side(b, self.n)
         cdef double[::1] xv = x
-        if xv.shape[0] != self.n:
-            raise ValueError(f"b has {xv.shape[0]} entries, the matrix {self.n} rows")
         if self.n:
             with nogil:
                 self._solve(&xv[0])
@@ -488,7 +494,7 @@ cdef class SupernodalCholesky:
         # 1: factored; 0: not positive definite (a zero pivot with ldl); -1:
         # an entry outside the pattern.
         cdef Py_ssize_t J, K, nextK, f, l, r0, rK, p, p0, p1, c, r, ii, jj, col, t
-        cdef int w, nr, wK, nrK, nR, nC, below, info
+        cdef int w, nr, wK, nrK, nR, nC, below
         cdef double one = 1.0, zero = 0.0, pivot, scale
         cdef double* X
         cdef double* XK
@@ -672,11 +678,9 @@ cdef class CholeskyFactor:
     cdef public double smallest
 
     def solve(self, b):
-        """(L L')^-1 b."""
-        x = np.array(b, dtype=np.double).ravel()
+        """(L L')^-1 b (with ldl, (L D L')^-1 b)."""
+        x = _right_hand_side(b, self.n)
         cdef double[::1] xv = x
-        if xv.shape[0] != self.n:
-            raise ValueError(f"b has {xv.shape[0]} entries, the matrix {self.n} rows")
         cdef double[::1] tmp = np.empty(max(self.below, 1), dtype=np.double)
         if self.n:
             with nogil:

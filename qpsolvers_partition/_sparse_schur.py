@@ -213,24 +213,17 @@ def _triangle(pattern: spa.csc_matrix, order: np.ndarray) -> spa.csc_matrix:
     return triangle
 
 
-def factor_in_order(M: spa.csc_matrix, order: np.ndarray, analysis, ldl: bool):
-    """The compiled factor of M (symmetric CSC) in ``order`` on ``analysis``, or None.
+def factor_in_order(M: spa.csc_matrix, order: np.ndarray, analysis):
+    """The compiled L D L' of a quasi-definite M (symmetric CSC) in ``order``, or None.
 
-    ``ldl``: L D L' (quasi-definite M), else the pivots must be positive;
-    None at a zero pivot (or a non-positive one without ``ldl``), and where
-    M leaves the analysed pattern. Its ``solve`` takes and returns vectors in
-    M's own order.
+    None at a zero pivot, and where M leaves the analysed pattern. Its
+    ``solve`` takes and returns vectors in M's own order.
     """
-    reordered = spa.csc_matrix(M[order][:, order])
     try:
-        if isinstance(analysis, SupernodalCholesky):
-            factor = analysis.factor(reordered.indptr, reordered.indices, reordered.data, ldl)
-        else:
-            upper = spa.triu(reordered, format="csc")
-            factor = analysis.factor(upper.indptr, upper.indices, upper.data)
+        factor = _compiled_factor(analysis, spa.csc_matrix(M[order][:, order]), ldl=True)
     except ValueError:
         return None
-    if factor is None or (not ldl and factor.positive < M.shape[0]):
+    if factor is None:
         return None
 
     def solve(r: np.ndarray) -> np.ndarray:
@@ -239,6 +232,20 @@ def factor_in_order(M: spa.csc_matrix, order: np.ndarray, analysis, ldl: bool):
         return out
 
     return solve
+
+
+def _compiled_factor(analysis, M: spa.csc_matrix, ldl: bool):
+    """M's factor on ``analysis`` (M symmetric CSC in its order), or None at a zero pivot.
+
+    :class:`SupernodalCholesky` reads M's lower triangle (its L D L' with
+    ``ldl``, else its Cholesky: None at a pivot that is not positive);
+    :class:`SymbolicLDL` the upper one. ValueError where M leaves the
+    analysed pattern.
+    """
+    if isinstance(analysis, SupernodalCholesky):
+        return analysis.factor(M.indptr, M.indices, M.data, ldl)
+    upper = spa.triu(M, format="csc")
+    return analysis.factor(upper.indptr, upper.indices, upper.data)
 
 
 @dataclass
@@ -293,11 +300,7 @@ def ldl(S: spa.csc_matrix, floor: float, symbolic=None):
     """
     if symbolic is not None:
         try:
-            if isinstance(symbolic, SupernodalCholesky):  # reads S's lower triangle
-                factor = symbolic.factor(S.indptr, S.indices, S.data)
-            else:
-                upper = spa.triu(S, format="csc")
-                factor = symbolic.factor(upper.indptr, upper.indices, upper.data)
+            factor = _compiled_factor(symbolic, S, ldl=False)
         except ValueError:  # outside the analysed pattern (a bug): SuperLU's factor below
             pass
         else:

@@ -35,16 +35,20 @@ def quasi_definite(seed: int, n: int, m: int, density: float):
     density=st.floats(0.0, 0.3),
 )
 def test_quasi_definite_solves_match_dense(seed, n, m, density):
+    # Both kernels: the up-looking L D L' and the supernodal one.
     K = quasi_definite(seed, n, m, density)
     U = upper(K)
-    factor = _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(U.indptr, U.indices, U.data)
-    assert factor is not None
-    # Inertia of a quasi-definite matrix: n positive pivots, m negative.
-    assert factor.positive == n
     b = np.random.default_rng(seed).standard_normal(n + m)
-    x = factor.solve(b)
     expected = np.linalg.solve(K.toarray(), b)
-    assert np.abs(x - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
+    for factor in (
+        _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(U.indptr, U.indices, U.data),
+        _supernodal(K).factor(K.indptr, K.indices, K.data, ldl=True),
+    ):
+        assert factor is not None
+        # Inertia of a quasi-definite matrix: n positive pivots, m negative.
+        assert factor.positive == n
+        x = factor.solve(b)
+        assert np.abs(x - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -72,6 +76,7 @@ def test_a_zero_pivot_gives_none():
     K = spa.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))  # singular: second pivot 0
     U = upper(K)
     assert _sparse_ldl.SymbolicLDL(U.indptr, U.indices).factor(U.indptr, U.indices, U.data) is None
+    assert _supernodal(K).factor(*_triangle(K), ldl=True) is None
 
 
 def test_a_pattern_outside_the_analysis_is_refused():
@@ -315,24 +320,6 @@ def test_sparse_schur_takes_supernodes_where_columns_are_long(monkeypatch):
         assert np.abs(supernodal - reference).max() <= 1e-9 * (1.0 + np.abs(reference).max())
     finally:
         _sparse_schur._ORDERS.clear()
-
-
-@settings(max_examples=40, deadline=None)
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    n=st.integers(1, 60),
-    m=st.integers(0, 40),
-    density=st.floats(0.0, 0.3),
-)
-def test_supernodal_ldl_of_quasi_definite_matrices_matches_dense(seed, n, m, density):
-    K = quasi_definite(seed, n, m, density)
-    factor = _supernodal(K).factor(K.indptr, K.indices, K.data, ldl=True)
-    assert factor is not None and factor.positive == n  # inertia (n, m)
-    b = np.random.default_rng(seed).standard_normal(n + m)
-    expected = np.linalg.solve(K.toarray(), b)
-    assert np.abs(factor.solve(b) - expected).max() <= 1e-9 * (1.0 + np.abs(expected).max())
-    singular = spa.csc_matrix(np.array([[1.0, 1.0], [1.0, 1.0]]))
-    assert _supernodal(singular).factor(*_triangle(singular), ldl=True) is None
 
 
 def test_supernodal_ldl_of_a_wide_dense_panel():
