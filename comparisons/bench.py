@@ -103,7 +103,9 @@ def torques_at_capacity(A, lb, ub, delta: float, rng: np.random.Generator) -> np
 SLOW_CALL = 0.5
 
 
-def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
+def median_times(
+    problems, names, repeats: int, formats: dict | None = None
+) -> dict[str, np.ndarray]:
     """Median time per problem and solver (seconds); NaN where a solver failed.
 
     Problem by problem, each solver makes one untimed call and then
@@ -113,27 +115,41 @@ def median_times(problems, names, repeats: int) -> dict[str, np.ndarray]:
     slowed the next solver's call 2-3x whoever it was. A solver whose
     untimed call fails is not timed on that problem, and one whose untimed
     call took more than ``SLOW_CALL`` seconds is timed once (at capacity,
-    OSQP runs 10 s to its iteration limit).
+    OSQP runs 10 s to its iteration limit). A peer with a dense and a sparse
+    backend (``solvers.TWO_BACKENDS``) is timed on both formats and keeps
+    the faster median; ``formats``, when given, collects the format that won
+    per solver (one entry a problem).
     """
-    times = {name: np.full((len(problems), repeats), np.nan) for name in names}
-    prepared = {name: [solvers.prepare(p, name) for p in problems] for name in names}
-    for i in range(len(problems)):
+    times = {name: np.full(len(problems), np.nan) for name in names}
+    for i, problem in enumerate(problems):
         for name in names:
             kwargs = solvers.settings_for(
                 name, solvers.HIGH if name != "partition" else solvers.DEFAULT
             )
-            start = time.perf_counter()
-            sol = qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
-            if not sol.found:
-                continue
-            slow = time.perf_counter() - start > SLOW_CALL
-            for r in range(1 if slow else repeats):
-                start = time.perf_counter()
-                sol = qpsolvers.solve_problem(prepared[name][i], solver=name, **kwargs)
-                elapsed = time.perf_counter() - start
-                if sol.found:
-                    times[name][i, r] = elapsed
-    return {name: np.nanmedian(t, axis=1) for name, t in times.items()}
+            for fmt, prepared in solvers.variants(problem, name):
+                elapsed = _median_time(prepared, name, kwargs, repeats)
+                if not elapsed >= times[name][i]:  # NaN so far, or faster
+                    times[name][i] = elapsed
+                    if formats is not None and np.isfinite(elapsed):
+                        formats.setdefault(name, {})[i] = fmt
+    return times
+
+
+def _median_time(problem: qpsolvers.Problem, name: str, kwargs: dict, repeats: int) -> float:
+    """Median seconds of ``repeats`` calls after an untimed one; NaN when a call fails."""
+    start = time.perf_counter()
+    sol = qpsolvers.solve_problem(problem, solver=name, **kwargs)
+    if not sol.found:
+        return np.nan
+    slow = time.perf_counter() - start > SLOW_CALL
+    samples = []
+    for _ in range(1 if slow else repeats):
+        start = time.perf_counter()
+        sol = qpsolvers.solve_problem(problem, solver=name, **kwargs)
+        elapsed = time.perf_counter() - start
+        if sol.found:
+            samples.append(elapsed)
+    return float(np.median(samples)) if samples else np.nan
 
 
 def limit_time(problem: qpsolvers.Problem, repeats: int) -> float:
@@ -167,7 +183,8 @@ def geometric_mean(values) -> float:
 def report_families(families, names, repeats: int) -> None:
     print("\n== 1-2. Per-instance speed (t_peer / t_partition; > 1 means partition is faster)")
     for label, problems in families.items():
-        med = median_times(problems, names, repeats)
+        won: dict = {}
+        med = median_times(problems, names, repeats, won)
         part = med["partition"]
         peers = [n for n in names if n != "partition"]
         ratios = {n: med[n] / part for n in peers}
@@ -176,16 +193,23 @@ def report_families(families, names, repeats: int) -> None:
         # The same problems with P given as scipy.sparse.diags: what reading
         # a dense P (an O(n^2) scan to find it is diagonal) costs partition.
         sparse_p = median_times([_sparse_diagonal(p) for p in problems], ["partition"], repeats)
-        cells = "  ".join(f"{n} {geometric_mean(r):.1f}x" for n, r in ratios.items())
+        cells = "  ".join(f"{_label(n, won)} {geometric_mean(r):.1f}x" for n, r in ratios.items())
         worst = min(((np.nanmin(r), n) for n, r in ratios.items() if np.isfinite(r).any()))
         print(
             f"{label:20s} n={problems[0].A.shape[1]:4d} m={problems[0].A.shape[0]:3d}  "
             f"partition median {1e3 * np.median(part):.3f} ms  vs fastest peer "
             f"{geometric_mean(fastest / part):.1f}x (geo. mean)  slowest case {worst[0]:.2f}x "
-            f"({worst[1]})  partition / limit {geometric_mean(part / limit):.1f}x "
+            f"({_label(worst[1], won)})  partition / limit {geometric_mean(part / limit):.1f}x "
             f"(P sparse: {geometric_mean(sparse_p['partition'] / limit):.1f}x)"
         )
         print(f"{'':20s} {cells}")
+
+
+def _label(name: str, won: dict) -> str:
+    """The solver's name, with the format(s) it was fastest in when it has two backends."""
+    if name not in solvers.TWO_BACKENDS or not won.get(name):
+        return name
+    return f"{name}[{'/'.join(sorted(set(won[name].values())))}]"
 
 
 def motion(n_frames: int, n_muscles: int = 508, n_joints: int = 30, seed: int = 0):
@@ -236,14 +260,17 @@ def report_motion(n_frames: int, names) -> None:
     for x_cold, x_warm in zip(cold_x, warm_x, strict=True):
         assert x_warm is not None and np.abs(x_cold - x_warm).max() <= 1e-9
     peers = {}
+    sample = frames[:: max(1, n_frames // 10)]
     for name in (n for n in names if n != "partition"):
-        sample = frames[:: max(1, n_frames // 10)]
-        prepared = [solvers.prepare(p, name) for p in sample]
         kwargs = solvers.settings_for(name, solvers.HIGH)
-        start = time.perf_counter()
-        for p in prepared:
-            qpsolvers.solve_problem(p, solver=name, **kwargs)
-        peers[name] = (time.perf_counter() - start) / len(prepared)
+        # A peer with two backends: the faster format's pass.
+        for fmt in range(len(solvers.variants(sample[0], name))):
+            prepared = [solvers.variants(p, name)[fmt][1] for p in sample]
+            start = time.perf_counter()
+            for p in prepared:
+                qpsolvers.solve_problem(p, solver=name, **kwargs)
+            elapsed = (time.perf_counter() - start) / len(prepared)
+            peers[name] = min(peers.get(name, np.inf), elapsed)
     fastest_name = min(peers, key=peers.get)
     cold_med, warm_med = np.median(cold_t), np.median(warm_t)
     print(

@@ -88,7 +88,9 @@ def run_problem(
         if same:
             alias[(solver, label)] = same[0]
         if reason is None and solver not in prepared:
-            prepared[solver] = solver_table.prepare(bp.problem, solver)
+            # Of a peer with two backends, the faster on this problem.
+            settings = solver_table.settings_for(solver, label, time_limit)
+            prepared[solver] = solver_table.faster_variant(bp.problem, solver, settings)
     for r in range(repeats):
         k = r % len(configs)
         for solver, label in configs[k:] + configs[:k]:

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import importlib
 import sys
+import time
+import warnings
 
 import numpy as np
 import qpsolvers
@@ -105,7 +107,7 @@ SETTINGS: dict[str, dict[str, dict]] = {
 # Matrix format each solver consumes natively. Conversion happens once before
 # timing, so timings measure the solver and its qpsolvers wrapper rather than
 # scipy conversions; "native" keeps the corpus format (dense for the muscle
-# problems, CSC for Maros), which lets proxqp/piqp choose their backend.
+# problems, CSC for Maros).
 MATRIX_FORMAT = {
     "partition": "native",
     "proxqp": "native",
@@ -117,6 +119,16 @@ MATRIX_FORMAT = {
     "daqp": "dense",
 }
 
+# Peers with a dense and a sparse backend, which qpsolvers picks by the type
+# of P and A: a speed comparison times both and keeps the faster
+# (:func:`variants`). Neither wins everywhere (measured, session 22, one
+# core): on muscle problems (diagonal P, n = 80-508) PIQP's dense backend,
+# which factors the n x n KKT matrix, is 2-25x slower than its sparse one
+# (seed size 34 against 1.5 ms, full body at capacity 33 against 1.9 ms;
+# ProxQP 44 against 9.4 ms), while on a small dense QP with inequalities
+# (n = 30) it is 2.8x faster (0.22 against 0.63 ms). Until session 22 the
+# speed comparisons gave both peers the dense backend on dense inputs.
+TWO_BACKENDS = ("piqp", "proxqp")
 # Interior-point peers stop at a duality gap of ~1e-9, which leaves x only
 # accurate to about sqrt(gap) near weakly active bounds: measured 3e-8..6e-6
 # from partition on the gate corpus at "high", shrinking to <1e-8 as their
@@ -214,9 +226,9 @@ def skip_reason(solver: str, n: int) -> str | None:
     return None
 
 
-def prepare(problem: qpsolvers.Problem, solver: str) -> qpsolvers.Problem:
-    """Copy of ``problem`` with matrices in the solver's native format."""
-    fmt = MATRIX_FORMAT.get(solver, "native")
+def prepare(problem: qpsolvers.Problem, solver: str, fmt: str | None = None) -> qpsolvers.Problem:
+    """Copy of ``problem`` with matrices in ``fmt`` (default: the solver's native format)."""
+    fmt = fmt or MATRIX_FORMAT.get(solver, "native")
     if fmt == "native":
         return problem
 
@@ -229,3 +241,41 @@ def prepare(problem: qpsolvers.Problem, solver: str) -> qpsolvers.Problem:
 
     p = problem
     return qpsolvers.Problem(convert(p.P), p.q, convert(p.G), p.h, convert(p.A), p.b, p.lb, p.ub)
+
+
+def variants(problem: qpsolvers.Problem, solver: str) -> list[tuple[str, qpsolvers.Problem]]:
+    """``(format, problem)`` for each input format a speed comparison times the solver on.
+
+    Both formats for the peers of ``TWO_BACKENDS`` (each picks its backend
+    by the type of P and A), else the solver's native one alone.
+    """
+    if solver in TWO_BACKENDS:
+        return [(fmt, prepare(problem, solver, fmt)) for fmt in ("dense", "sparse")]
+    return [(MATRIX_FORMAT.get(solver, "native"), prepare(problem, solver))]
+
+
+def faster_variant(problem: qpsolvers.Problem, solver: str, settings: dict) -> qpsolvers.Problem:
+    """The problem in the solver's faster input format, by one call in each after a warm one.
+
+    The cross-check runs each solver on one format; for the peers of
+    ``TWO_BACKENDS`` it is the faster here (the gaps that matter are 2-25x,
+    beyond a single call's noise). Failures count as infinitely slow.
+    """
+    options = variants(problem, solver)
+    if len(options) == 1:
+        return options[0][1]
+    best, best_time = options[0][1], np.inf
+    for _, candidate in options:
+        elapsed = np.inf
+        for _ in range(2):  # the first call pays the backend's set-up
+            start = time.perf_counter()
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    found = qpsolvers.solve_problem(candidate, solver=solver, **settings).found
+            except Exception:  # a failing format is not chosen
+                found = False
+            elapsed = time.perf_counter() - start if found else np.inf
+        if elapsed < best_time:
+            best, best_time = candidate, elapsed
+    return best

@@ -352,3 +352,28 @@ def test_a_maros_failure_says_why():
     assert failure(dict(time=np.inf, status="time limit", residuals=(np.inf,) * 3)) == "T"
     assert failure(dict(time=12.0, status="optimal", residuals=(1e-15,) * 3)) == "T"
     assert failure(dict(time=1.0, status="stalled", residuals=(np.inf,) * 3)) == "N"
+
+
+def test_peers_with_two_backends_are_timed_in_both_formats():
+    import scipy.sparse as spa
+
+    from comparisons import bench
+
+    bp = muscles.load()[0]
+    problem = bp.problem
+    formats = dict(solvers.variants(problem, "piqp"))
+    assert set(formats) == {"dense", "sparse"}
+    assert isinstance(formats["dense"].P, np.ndarray) and spa.issparse(formats["sparse"].P)
+    assert spa.issparse(formats["sparse"].A)
+    # One format for the others: their native one.
+    assert [fmt for fmt, _ in solvers.variants(problem, "osqp")] == ["sparse"]
+    assert [fmt for fmt, _ in solvers.variants(problem, "partition")] == ["native"]
+    names = [n for n in ("partition", "piqp") if n in qpsolvers.available_solvers]
+    won: dict = {}
+    times = bench.median_times([problem], names, 2, won)
+    assert all(np.isfinite(times[n][0]) and times[n][0] > 0.0 for n in names)
+    if "piqp" in names:
+        assert won["piqp"][0] in ("dense", "sparse")
+        chosen = solvers.faster_variant(problem, "piqp", solvers.settings_for("piqp", "high"))
+        assert spa.issparse(chosen.P) == spa.issparse(chosen.A)  # one of the two formats
+        assert qpsolvers.solve_problem(chosen, solver="piqp").found
