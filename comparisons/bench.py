@@ -4,9 +4,12 @@
 
 1. Muscle instances (seed size 508 x 30; MyoSuite full body; OpenSim-sized
    90 x 17 and MyoSuite legs; full body at capacity: torques 1e-6 to 1e-2
-   of the box inside what the muscles can produce): median time of ``qpsolvers.solve_problem`` for
-   partition and each peer at high-accuracy settings, on the same Problem
-   objects, solvers taking turns problem by problem. Prints t_peer /
+   of the box inside what the muscles can produce): median time of
+   ``qpsolvers.solve_problem`` for partition and each peer at high-accuracy
+   settings, on the same Problem objects (PIQP and ProxQP, which pick a
+   dense or a sparse backend by the type of P and A, in both formats, the
+   faster counting: ``solvers.variants``), solvers taking turns problem by
+   problem. Prints t_peer /
    t_partition (above 1: partition is faster), the geometric mean against the
    fastest peer, and the slowest comparison (partition must never be slower).
 2. The linear-algebra limit: one Schur complement build, its Cholesky
@@ -14,7 +17,9 @@
    with P passed as ``scipy.sparse.diags`` (no O(n^2) scan of a dense P).
 3. A smooth 100 Hz motion of a 508-muscle model whose moment arms change with
    the pose: cold frames, warm frames (``PartitionSolver``), frames per second,
-   against the fastest peer's per-frame time.
+   against the fastest peer's per-frame time; then (3b) a maximal effort of
+   the bundled full-body pose, torques 1e-4 inside capacity whose direction
+   turns from frame to frame (:func:`motion_at_capacity`).
 4. Peak memory (tracemalloc) of a 5,000-muscle x 100-torque solve.
 
 Timing is wall time on a shared machine: ratios are what count, and they are
@@ -99,8 +104,10 @@ def torques_at_capacity(A, lb, ub, delta: float, rng: np.random.Generator) -> np
     return A @ ((1.0 - delta) * vertex + delta * rng.uniform(lb, ub))
 
 
-# An untimed call above this many seconds: the solver is timed once there.
+# An untimed call above this many seconds: the solver is timed once there;
+# and the seconds after which a peer's pass over a motion's frames stops.
 SLOW_CALL = 0.5
+SLOW_PASS = 2.0
 
 
 def median_times(
@@ -231,11 +238,38 @@ def motion(n_frames: int, n_muscles: int = 508, n_joints: int = 30, seed: int = 
     return frames
 
 
-def report_motion(n_frames: int, names) -> None:
+def motion_at_capacity(n_frames: int, delta: float = 1e-4, seed: int = 0):
+    """A maximal effort: a full-body pose's torques ``delta`` inside capacity, turning slowly.
+
+    b = A x*, x* = (1 - delta) v + delta u as in :func:`at_capacity`, with v
+    the vertex of the box that maximises w'Ax for a direction w that turns
+    from w0 to w1 over the frames (v changes every frame or two) and u
+    moving from u0 to u1. None without the bundled full-body poses.
+    """
+    from .corpora.myosim import load_bundled
+
+    body = [i for i in load_bundled() if i["name"].startswith("fullbody") and i["A"].shape[0] > 60]
+    if not body:
+        return None
+    A, lb, ub = body[0]["A"], body[0]["lb"], body[0]["ub"]
+    rng = np.random.default_rng(seed)
+    w0, w1 = rng.standard_normal(A.shape[0]), rng.standard_normal(A.shape[0])
+    u0, u1 = rng.uniform(lb, ub), rng.uniform(lb, ub)
+    P = 2.0 * np.eye(A.shape[1])
+    frames = []
+    for k in range(n_frames):
+        s = k / max(n_frames - 1, 1)
+        vertex = np.where(A.T @ (np.cos(0.5 * s) * w0 + np.sin(0.5 * s) * w1) > 0.0, ub, lb)
+        x_star = (1.0 - delta) * vertex + delta * ((1.0 - s) * u0 + s * u1)
+        frames.append(_problem(A, A @ x_star, lb, ub, P))
+    return frames
+
+
+def report_motion(frames, title: str, names) -> None:
     from qpsolvers_partition.sequence import PartitionSolver
 
-    print(f"\n== 3. Smooth 100 Hz motion, 508 muscles x 30 torques, {n_frames} frames")
-    frames = motion(n_frames)
+    n_frames = len(frames)
+    print(f"\n== {title}, {n_frames} frames")
     # Each pass runs the frames back to back, as a real-time loop would and
     # as the peers are timed below (a mean over a back-to-back pass); until
     # session 6 cold and warm solves alternated frame by frame.
@@ -263,13 +297,17 @@ def report_motion(n_frames: int, names) -> None:
     sample = frames[:: max(1, n_frames // 10)]
     for name in (n for n in names if n != "partition"):
         kwargs = solvers.settings_for(name, solvers.HIGH)
-        # A peer with two backends: the faster format's pass.
+        # A peer with two backends: the faster format's pass. A pass stops
+        # after SLOW_PASS seconds (OSQP at capacity: 9 s a frame).
         for fmt in range(len(solvers.variants(sample[0], name))):
             prepared = [solvers.variants(p, name)[fmt][1] for p in sample]
-            start = time.perf_counter()
+            start, done = time.perf_counter(), 0
             for p in prepared:
                 qpsolvers.solve_problem(p, solver=name, **kwargs)
-            elapsed = (time.perf_counter() - start) / len(prepared)
+                done += 1
+                if time.perf_counter() - start > SLOW_PASS:
+                    break
+            elapsed = (time.perf_counter() - start) / done
             peers[name] = min(peers.get(name, np.inf), elapsed)
     fastest_name = min(peers, key=peers.get)
     cold_med, warm_med = np.median(cold_t), np.median(warm_t)
@@ -324,7 +362,14 @@ def main(argv=None) -> int:
     print("environment: " + ", ".join(f"{k}={v}" for k, v in env.items()))
     print(f"solvers: {names} (peers at the 'high' settings of comparisons/solvers.py)")
     report_families(instances(), names, args.repeats)
-    report_motion(args.frames, names)
+    report_motion(motion(args.frames), "3. Smooth 100 Hz motion, 508 muscles x 30 torques", names)
+    at_capacity_frames = motion_at_capacity(args.frames)
+    if at_capacity_frames is not None:
+        report_motion(
+            at_capacity_frames,
+            "3b. A maximal effort: full body 416 x 71, torques 1e-4 inside capacity",
+            names,
+        )
     report_memory()
     return 0
 
