@@ -7,7 +7,8 @@ inequalities, low-rank and banded curvature, many sparse rows, portfolios),
 a few seconds each. For every family and seed it prints the time of each
 solver (the median of up to 15 calls while they take under 0.05 s in all,
 else one call; peers at the "high" settings of ``comparisons/solvers.py``,
-partition at its defaults), the fastest peer's time over partition's (above
+partition at its defaults; PIQP in the faster of its dense and sparse
+inputs), the fastest peer's time over partition's (above
 1: partition faster) and partition's objective relative to the best peer's.
 A ``wrong`` line is an answer whose objective is 1e-6 (relative) above a
 peer's or that leaves its rows, box or inequalities by more than 1e-9 of
@@ -27,7 +28,7 @@ import qpsolvers
 import scipy.sparse as spa
 
 from .fuzz import feasible, objective
-from .solvers import HIGH, settings_for
+from .solvers import HIGH, settings_for, variants
 
 PEERS = ("clarabel", "piqp")
 
@@ -183,7 +184,20 @@ FAMILIES = {
 
 
 def timed(problem: qpsolvers.Problem, solver: str):
-    """(solution or None, seconds): the median of calls for SHORT s, else one call."""
+    """(solution or None, seconds): the median of calls for SHORT s, else one call.
+
+    A peer with a dense and a sparse backend (PIQP) is timed in both input
+    formats (``solvers.variants``): the faster one that finds an answer counts.
+    """
+    best = (None, math.inf)
+    for _, prepared in variants(problem, solver):
+        sol, elapsed = _timed(prepared, solver)
+        if (sol is not None, -elapsed) > (best[0] is not None, -best[1]):
+            best = (sol, elapsed)
+    return best
+
+
+def _timed(problem: qpsolvers.Problem, solver: str):
     kwargs = {} if solver == "partition" else settings_for(solver, HIGH)
     times: list = []
     while len(times) < REPEATS and sum(times) < SHORT:

@@ -246,11 +246,17 @@ def prepare(problem: qpsolvers.Problem, solver: str, fmt: str | None = None) -> 
 def variants(problem: qpsolvers.Problem, solver: str) -> list[tuple[str, qpsolvers.Problem]]:
     """``(format, problem)`` for each input format a speed comparison times the solver on.
 
-    Both formats for the peers of ``TWO_BACKENDS`` (each picks its backend
-    by the type of P and A), else the solver's native one alone.
+    For the peers of ``TWO_BACKENDS`` (each picks its backend by the type of
+    P and A) a dense problem in both formats, a problem with a sparse matrix
+    in the sparse one only: densified, a sparse problem of a few thousand
+    variables took PIQP's dense backend minutes (a family of
+    ``comparisons families``), which no user with sparse data would try.
+    Else the solver's native format alone.
     """
     if solver in TWO_BACKENDS:
-        return [(fmt, prepare(problem, solver, fmt)) for fmt in ("dense", "sparse")]
+        given_sparse = any(spa.issparse(M) for M in (problem.P, problem.G, problem.A))
+        formats = ("sparse",) if given_sparse else ("dense", "sparse")
+        return [(fmt, prepare(problem, solver, fmt)) for fmt in formats]
     return [(MATRIX_FORMAT.get(solver, "native"), prepare(problem, solver))]
 
 
