@@ -373,12 +373,42 @@ cdef double _evaluate(const double[::1, :] As, const double[::1] q,
                       const double[::1] step, double t, double[::1] y_new, double[::1] c,
                       double[::1] u, double[::1] x, double[::1] g, double* xmax) noexcept nogil:
     """x(y + t step) and g = A x - b there; returns the dual value d(y + t step)."""
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
-    cdef double value = 0.0
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i
     for i in range(m):
         y_new[i] = y[i] + t * step[i]
     memcpy(&c[0], &q[0], n * sizeof(double))
     _times_transpose(As, y_new, c)
+    return _point(As, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
+
+
+cdef double _evaluate_on_line(const double[::1, :] As, const double[::1] c0,
+                              const double[::1] w, const double[::1] p,
+                              const double[::1] inv_p, const double[::1] lb,
+                              const double[::1] ub, const double[::1] b, const double[::1] y,
+                              const double[::1] step, double t, double[::1] y_new,
+                              double[::1] c, double[::1] u, double[::1] x, double[::1] g,
+                              double* xmax) noexcept nogil:
+    """:func:`_evaluate` with c = c0 + t w: the line search's point without a product with A'.
+
+    w is the unit trial's c less c0 (``_line_from_trial``), so c is the
+    convex combination (1 - t) c0 + t c1 of two points' c: its rounding does
+    not grow from step to step. g comes from A itself, as in _evaluate.
+    """
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    for i in range(m):
+        y_new[i] = y[i] + t * step[i]
+    for j in range(n):
+        c[j] = c0[j] + t * w[j]
+    return _point(As, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
+
+
+cdef double _point(const double[::1, :] As, const double[::1] p, const double[::1] inv_p,
+                   const double[::1] lb, const double[::1] ub, const double[::1] b,
+                   const double[::1] y_new, const double[::1] c, double[::1] u, double[::1] x,
+                   double[::1] g, double* xmax) noexcept nogil:
+    """x = clip(-c / p), g = b - A x and the dual value at y_new, whose c = q + A'y_new."""
+    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef double value = 0.0
     xmax[0] = 0.0
     for j in range(n):
         u[j] = -c[j] * inv_p[j]
@@ -425,13 +455,20 @@ cdef double _value_on_line(const double[::1] c0, const double[::1] w, const doub
     return value
 
 
-cdef double _line(const double[::1, :] As, const double[::1] step, const double[::1] b,
-                  double[::1] w) noexcept nogil:
-    """w = A' step (for the O(n) trial points of :func:`_value_on_line`); returns step'b."""
+cdef double _line_from_trial(const double[::1] c0, const double[::1] c1,
+                             const double[::1] step, const double[::1] b,
+                             double[::1] w) noexcept nogil:
+    """w = c1 - c0 = A' step, from c at the start and at the unit trial; returns step'b.
+
+    For the O(n) trial points of :func:`_value_on_line` and the accepted
+    point (:func:`_evaluate_on_line`): the unit trial has already paid for
+    A'(y + step), so a line search costs one product with A (for g at its
+    point) instead of three (measured: 71 x 416 at capacity, five of a
+    line-searched step's products).
+    """
     cdef Py_ssize_t j
     for j in range(w.shape[0]):
-        w[j] = 0.0
-    _times_transpose(As, step, w)
+        w[j] = c1[j] - c0[j]
     return _dot(step, b)
 
 
@@ -880,7 +917,7 @@ def newton_loop(
                 if prox or not (_certificate_margin(As, lb, ub, b, step, scratch)
                                 > certificate_margin):
                     unit = False
-                    db = _line(As, step, b, w)
+                    db = _line_from_trial(c0, c, step, b, w)
                     obj0 = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 0.0, db,
                                           y_new, &sc) - _penalty(y_new, anchor, mu)
                     va = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 1.0, db,
@@ -927,7 +964,7 @@ def newton_loop(
                     # (rounding), geometric bracketing, then Illinois.
                     searched = True
                     unit = False
-                    db = _line(As, step, b, w)
+                    db = _line_from_trial(c0, c, step, b, w)
                     # Trial values compare with the start's value computed
                     # the same way, not with obj: no rounding-level ties.
                     obj0 = _value_on_line(c0, w, p, inv_p, lb, ub, b, y, step, 0.0, db,
@@ -957,10 +994,15 @@ def newton_loop(
                                        mu, ta, sa, tb, sb, s0, obj0, ta,
                                        obj0 if ta == 0.0 else v, max_evals, &t)
             if ok and not unit:
-                # The accepted point of a line search in full: x, g and the
-                # value from A itself.
-                new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u, x, g,
-                                    &xmax)
+                # The accepted point of a line search in full: g and the value
+                # with a product with A, c on the line (two products with A'
+                # fewer a step) or, for an extended step, from A' itself.
+                if t <= 1.0:
+                    new_obj = _evaluate_on_line(As, c0, w, p, inv_p, lb, ub, b, y, step, t,
+                                                y_new, c, u, x, g, &xmax)
+                else:  # an extended step: c0 + t w would scale w's rounding by t
+                    new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u, x,
+                                        g, &xmax)
                 new_obj -= _penalty(y_new, anchor, mu)
                 if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
                     converged = True

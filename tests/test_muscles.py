@@ -177,12 +177,14 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
 @pytest.mark.usefixtures("illinois")
 def test_at_capacity_a_unit_step_on_one_piece_is_polished(monkeypatch):
     # A full-body pose at capacity with random muscle weights (`python -m
-    # comparisons capacity`, problem 133): the kernel stops after a line
-    # search without increase, and the numpy iteration's unit Newton steps
-    # then keep the free set with a residual of rounding. Until session 13
-    # its stall test, reset by that rounding, took 17 more steps (1 ms each)
-    # before the polish; the polish now follows the first such step.
-    problem = _sweep_problem(133)
+    # comparisons capacity`, problem 141; 133 until session 22, whose line
+    # searches take c on the line and now end that one in the kernel): the
+    # kernel stops after a line search without increase, and the numpy
+    # iteration's unit Newton steps then keep the free set with a residual
+    # of rounding. Until session 13 its stall test, reset by that rounding,
+    # took 17 more steps (1 ms each) before the polish; the polish now
+    # follows the first such step.
+    problem = _sweep_problem(141)
     sol, handoff = _solve_recording(monkeypatch, problem)
     assert handoff.reason == "line search without increase"
     assert "augmented_polish" in sol.extras["safeguards"]
