@@ -1144,8 +1144,9 @@ def newton_loop(
             retries)
 
 
-def kkt_diagonal(
-    const double[::1] p,
+def kkt_terms(
+    const double[::1] curvature,
+    bint diagonal,
     const double[::1] q,
     const double[::1] lb,
     const double[::1] ub,
@@ -1157,8 +1158,9 @@ def kkt_diagonal(
     const double[::1] abs_Ax,
     const unsigned char[::1] fixed,
 ):
-    """``_residuals.kkt_point`` for a diagonal P, in one pass over the variables.
+    """``_residuals.kkt_point`` in one pass over the variables.
 
+    ``curvature`` is P's diagonal when ``diagonal``, else the product P x.
     Returns ``(z_box, terms)`` with ``terms`` the tuple (x'Px, q'x, b'y, low,
     up, primal, primal_scale, dual, dual_scale): what ``kkt_point`` combines.
     """
@@ -1169,7 +1171,7 @@ def kkt_diagonal(
     cdef double primal = 0.0, primal_scale = 1.0, dual = 0.0, dual_scale = 1.0, t
     with nogil:
         for j in range(n):
-            px = p[j] * x[j]
+            px = curvature[j] * x[j] if diagonal else curvature[j]
             st = px + q[j] + ATy[j]
             z[j] = -st if fixed[j] else 0.0
             t = fabs(st + z[j])

@@ -21,21 +21,45 @@ def kkt_point(
     terms each is made of (at least 1). ``products`` = (A x - b, |A| |x|, A'y)
     when the caller already has them.
     """
-    A = qp.A
     if products is None:
+        A = qp.A
         absA = abs(A) if spa.issparse(A) else np.abs(A)
         products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
+    z_box, terms = _point_terms(qp, x, y, fixed, products)
+    return z_box, _residuals_of(terms)
+
+
+def _point_terms(qp: BoxQP, x, y, fixed: np.ndarray, products: tuple) -> tuple:
+    """z_box and the terms of the residuals (see ``_lean.kkt_terms``)."""
     residual, absAx, ATy = products
-    if qp.diag is not None and _lean is not None:
-        z_box, terms = _lean.kkt_diagonal(
-            qp.diag, qp.q, qp.lb, qp.ub, qp.b, x, y, ATy, residual, absAx, fixed.view(np.uint8)
-        )
-    else:
-        z_box, terms = _terms(qp, x, y, fixed, residual, absAx, ATy)
+    if _lean is None or not (qp.diag is not None or isinstance(qp.P, np.ndarray)):
+        return _terms(qp, x, y, fixed, residual, absAx, ATy)
+    # One compiled pass: the numpy terms took 20-25 us of a 0.3 ms solve of
+    # qpsolvers' three-variable README example, each of the two calls.
+    diagonal = qp.diag is not None
+    curvature = qp.diag if diagonal else qp.P @ x
+    return _lean.kkt_terms(
+        curvature,
+        diagonal,
+        qp.q,
+        qp.lb,
+        qp.ub,
+        qp.b,
+        x,
+        y,
+        ATy,
+        residual,
+        absAx,
+        fixed.view(np.uint8),
+    )
+
+
+def _residuals_of(terms: tuple) -> dict:
+    """The objective and qpsolvers' residuals, absolute and relative, from the terms."""
     x_Px, q_x, b_y, low, up, primal, primal_scale, dual, dual_scale = terms
     gap = abs(x_Px + q_x + b_y + low + up)
     gap_scale = max(1.0, abs(x_Px), abs(q_x), abs(b_y), abs(low), abs(up))
-    return z_box, {
+    return {
         "objective": 0.5 * x_Px + q_x,
         "primal_residual": primal,
         "dual_residual": dual,
@@ -56,12 +80,10 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     A = qp.A
     absA = abs(A) if spa.issparse(A) else np.abs(A)
     products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
-    z_box, kkt = kkt_point(qp, x, y, ~part.free, products)
-    Px = qp.diag * x if qp.diag is not None else qp.P @ x
-    dual_scale = max(
-        1.0, *(float(np.max(np.abs(v), initial=0.0)) for v in (Px, qp.q, products[2], z_box))
-    )
-    sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / dual_scale
+    z_box, terms = _point_terms(qp, x, y, ~part.free, products)
+    kkt = _residuals_of(terms)
+    # The terms' dual scale, max(1, |Px|, |q|, |A'y|, |z_box|), is the sign test's.
+    sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / terms[8]
     return max(
         kkt["primal_residual_rel"],
         kkt["dual_residual_rel"],
@@ -120,7 +142,7 @@ def wrong_sign(qp: BoxQP, part: Partition, z_box: np.ndarray) -> np.ndarray:
 
 
 def _terms(qp: BoxQP, x, y, fixed, residual, absAx, ATy) -> tuple:
-    """z_box and the terms of the residuals (see ``_lean.kkt_diagonal``), with numpy."""
+    """z_box and the terms of the residuals (see ``_lean.kkt_terms``), with numpy."""
     Px = qp.diag * x if qp.diag is not None else qp.P @ x
     stationary = Px + qp.q + ATy
     z_box = np.where(fixed, -stationary, 0.0)
