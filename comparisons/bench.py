@@ -238,13 +238,19 @@ def motion(n_frames: int, n_muscles: int = 508, n_joints: int = 30, seed: int = 
     return frames
 
 
+# Frames over which the maximal effort's direction turns by 0.5 rad.
+CAPACITY_MOTION_FRAMES = 200
+
+
 def motion_at_capacity(n_frames: int, delta: float = 1e-4, seed: int = 0):
     """A maximal effort: a full-body pose's torques ``delta`` inside capacity, turning slowly.
 
     b = A x*, x* = (1 - delta) v + delta u as in :func:`at_capacity`, with v
     the vertex of the box that maximises w'Ax for a direction w that turns
-    from w0 to w1 over the frames (v changes every frame or two) and u
-    moving from u0 to u1. None without the bundled full-body poses.
+    by 0.5 rad from w0 towards w1 every 200 frames (2 s at 100 Hz; v changes
+    every frame or two) and u moving from u0 to u1 at the same pace: fewer
+    frames (``--quick``) are the start of the same motion. None without the
+    bundled full-body poses.
     """
     from .corpora.myosim import load_bundled
 
@@ -258,7 +264,7 @@ def motion_at_capacity(n_frames: int, delta: float = 1e-4, seed: int = 0):
     P = 2.0 * np.eye(A.shape[1])
     frames = []
     for k in range(n_frames):
-        s = k / max(n_frames - 1, 1)
+        s = k / (CAPACITY_MOTION_FRAMES - 1)
         vertex = np.where(A.T @ (np.cos(0.5 * s) * w0 + np.sin(0.5 * s) * w1) > 0.0, ub, lb)
         x_star = (1.0 - delta) * vertex + delta * ((1.0 - s) * u0 + s * u1)
         frames.append(_problem(A, A @ x_star, lb, ub, P))
@@ -299,8 +305,9 @@ def report_motion(frames, title: str, names) -> None:
         kwargs = solvers.settings_for(name, solvers.HIGH)
         # A peer with two backends: the faster format's pass. A pass stops
         # after SLOW_PASS seconds (OSQP at capacity: 9 s a frame).
-        for fmt in range(len(solvers.variants(sample[0], name))):
-            prepared = [solvers.variants(p, name)[fmt][1] for p in sample]
+        per_frame = [solvers.variants(p, name) for p in sample]
+        for fmt in range(len(per_frame[0])):
+            prepared = [variants[fmt][1] for variants in per_frame]
             start, done = time.perf_counter(), 0
             for p in prepared:
                 qpsolvers.solve_problem(p, solver=name, **kwargs)
