@@ -377,3 +377,24 @@ def test_peers_with_two_backends_are_timed_in_both_formats():
         chosen = solvers.faster_variant(problem, "piqp", solvers.settings_for("piqp", "high"))
         assert spa.issparse(chosen.P) == spa.issparse(chosen.A)  # one of the two formats
         assert qpsolvers.solve_problem(chosen, solver="piqp").found
+
+
+def test_the_maximal_effort_motion_is_feasible_and_its_warm_frames_match_cold_ones():
+    from comparisons import bench
+    from qpsolvers_partition.sequence import PartitionSolver
+
+    frames = bench.motion_at_capacity(6)
+    if frames is None:
+        pytest.skip("no bundled full-body poses")
+    assert len(frames) == 6 and all(p.A.shape == (71, 416) for p in frames)
+    # A quick run is the start of the same motion.
+    longer = bench.motion_at_capacity(8)
+    assert all(np.array_equal(a.b, b.b) for a, b in zip(frames, longer[:6], strict=True))
+    solver = PartitionSolver()
+    for problem in frames:
+        cold = qpsolvers.solve_problem(problem, solver="partition")
+        warm = solver.solve(problem)
+        assert cold.found and warm.found and np.abs(cold.x - warm.x).max() <= 1e-9
+        # 1e-4 of the box inside capacity: most muscles on a bound.
+        on_bounds = np.isclose(cold.x, problem.lb) | np.isclose(cold.x, problem.ub)
+        assert on_bounds.mean() > 0.5
