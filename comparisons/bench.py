@@ -135,9 +135,10 @@ def median_times(
             )
             for fmt, prepared in solvers.variants(problem, name):
                 elapsed = _median_time(prepared, name, kwargs, repeats)
-                if not elapsed >= times[name][i]:  # NaN so far, or faster
+                # A format that fails does not erase the other's time.
+                if np.isfinite(elapsed) and not elapsed >= times[name][i]:
                     times[name][i] = elapsed
-                    if formats is not None and np.isfinite(elapsed):
+                    if formats is not None:
                         formats.setdefault(name, {})[i] = fmt
     return times
 
@@ -238,7 +239,7 @@ def motion(n_frames: int, n_muscles: int = 508, n_joints: int = 30, seed: int = 
     return frames
 
 
-# Frames over which the maximal effort's direction turns by 0.5 rad.
+# Frames over which the maximal effort's direction parameter grows by 0.5.
 CAPACITY_MOTION_FRAMES = 200
 
 
@@ -246,11 +247,12 @@ def motion_at_capacity(n_frames: int, delta: float = 1e-4, seed: int = 0):
     """A maximal effort: a full-body pose's torques ``delta`` inside capacity, turning slowly.
 
     b = A x*, x* = (1 - delta) v + delta u as in :func:`at_capacity`, with v
-    the vertex of the box that maximises w'Ax for a direction w that turns
-    by 0.5 rad from w0 towards w1 every 200 frames (2 s at 100 Hz; v changes
-    every frame or two) and u moving from u0 to u1 at the same pace: fewer
-    frames (``--quick``) are the start of the same motion. None without the
-    bundled full-body poses.
+    the vertex of the box that maximises w'Ax for w = cos(a) w0 + sin(a) w1,
+    a growing by 0.5 over each ``CAPACITY_MOTION_FRAMES`` frames (2 s at 100
+    Hz; v changes every frame or two), and u moving from u0 to u1 over the
+    first of them, then staying (a point of the box: every frame feasible):
+    fewer frames (``--quick``) are the start of the same motion. None
+    without the bundled full-body poses.
     """
     from .corpora.myosim import load_bundled
 
@@ -266,7 +268,8 @@ def motion_at_capacity(n_frames: int, delta: float = 1e-4, seed: int = 0):
     for k in range(n_frames):
         s = k / (CAPACITY_MOTION_FRAMES - 1)
         vertex = np.where(A.T @ (np.cos(0.5 * s) * w0 + np.sin(0.5 * s) * w1) > 0.0, ub, lb)
-        x_star = (1.0 - delta) * vertex + delta * ((1.0 - s) * u0 + s * u1)
+        u = u0 + min(s, 1.0) * (u1 - u0)
+        x_star = (1.0 - delta) * vertex + delta * u
         frames.append(_problem(A, A @ x_star, lb, ub, P))
     return frames
 
@@ -308,13 +311,14 @@ def report_motion(frames, title: str, names) -> None:
         per_frame = [solvers.variants(p, name) for p in sample]
         for fmt in range(len(per_frame[0])):
             prepared = [variants[fmt][1] for variants in per_frame]
-            start, done = time.perf_counter(), 0
+            start, done, found = time.perf_counter(), 0, True
             for p in prepared:
-                qpsolvers.solve_problem(p, solver=name, **kwargs)
+                found = found and qpsolvers.solve_problem(p, solver=name, **kwargs).found
                 done += 1
                 if time.perf_counter() - start > SLOW_PASS:
                     break
-            elapsed = (time.perf_counter() - start) / done
+            # A format that fails a frame does not count (it could fail fast).
+            elapsed = (time.perf_counter() - start) / done if found else np.inf
             peers[name] = min(peers.get(name, np.inf), elapsed)
     fastest_name = min(peers, key=peers.get)
     cold_med, warm_med = np.median(cold_t), np.median(warm_t)

@@ -398,3 +398,24 @@ def test_the_maximal_effort_motion_is_feasible_and_its_warm_frames_match_cold_on
         # 1e-4 of the box inside capacity: most muscles on a bound.
         on_bounds = np.isclose(cold.x, problem.lb) | np.isclose(cold.x, problem.ub)
         assert on_bounds.mean() > 0.5
+
+
+def test_a_format_that_fails_keeps_the_other_formats_time(monkeypatch):
+    # A review's reproducer: a finite dense time, then a failing sparse
+    # format, must leave the dense time (NaN erased it, and the peer's case
+    # dropped out of the fastest-peer ratios).
+    import scipy.sparse as spa
+
+    from comparisons import bench
+
+    def fake(problem, name, kwargs, repeats):
+        if name == "partition":
+            return 2e-3
+        return np.nan if spa.issparse(problem.P) else 1e-3
+
+    monkeypatch.setattr(bench, "_median_time", fake)
+    won: dict = {}
+    problem = muscles.load()[0].problem
+    times = bench.median_times([problem], ["partition", "piqp"], 1, won)
+    assert times["piqp"][0] == 1e-3 and won["piqp"] == {0: "dense"}
+    assert times["partition"][0] == 2e-3
