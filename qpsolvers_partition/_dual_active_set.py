@@ -86,7 +86,7 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
         return None
     A = qp.A.toarray() if spa.issparse(qp.A) else qp.A
     pinned = lb == ub
-    E = np.vstack([A[:m, :n], np.eye(n)[pinned]])
+    E = np.vstack([A[:m, :n], _unit_rows(np.flatnonzero(pinned), n)])
     keep = _independent_rows(E)
     E, e = E[keep], np.concatenate([qp.b[:m], lb[pinned]])[keep]
     C, c, kind = _inequality_rows(A[m:, :n], qp.b[m:], lb, ub, pinned)
@@ -169,11 +169,17 @@ def _inequality_rows(G, h, lb, ub, pinned):
     n = lb.size
     upper = np.flatnonzero(np.isfinite(ub) & ~pinned)
     lower = np.flatnonzero(np.isfinite(lb) & ~pinned)
-    eye = np.eye(n)
-    C = np.vstack([G, eye[upper], -eye[lower]])
+    C = np.vstack([G, _unit_rows(upper, n), _unit_rows(lower, n, -1.0)])
     c = np.concatenate([h, ub[upper], -lb[lower]])
     kind = np.concatenate([np.arange(G.shape[0]), -1 - upper, -1 - n - lower])
     return C, c, kind
+
+
+def _unit_rows(columns: np.ndarray, n: int, sign: float = 1.0) -> np.ndarray:
+    """The rows sign e_j' of the identity for j in ``columns``, without an n x n identity."""
+    rows = np.zeros((columns.size, n))
+    rows[np.arange(columns.size), columns] = sign
+    return rows
 
 
 def _partition(qp: BoxQP, n: int, active: list, kind: np.ndarray, pinned) -> Partition:
