@@ -413,7 +413,7 @@ cdef double _point(const double[::1, :] As, const double[::1] p, const double[::
                    const double[::1] lb, const double[::1] ub, const double[::1] b,
                    const double[::1] y_new, const double[::1] c, double[::1] u, double[::1] x,
                    double[::1] g, double* xmax) noexcept nogil:
-    """x = clip(-c / p), g = b - A x and the dual value at y_new, whose c = q + A'y_new."""
+    """x = clip(-c / p), g = A x - b and the dual value at y_new, whose c = q + A'y_new."""
     cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
     cdef double value = 0.0
     xmax[0] = 0.0

@@ -687,6 +687,15 @@ cdef class CholeskyFactor:
                 self._solve(&xv[0], &tmp[0])
         return x
 
+    cdef inline double* _panel(self, Py_ssize_t J, Py_ssize_t* f, int* w, Py_ssize_t* r0,
+                               int* nr) noexcept nogil:
+        """Supernode J's panel (column-major, nr rows): first column f, w columns, rows r0 on."""
+        f[0] = self.start[J]
+        w[0] = <int>(self.start[J + 1] - f[0])
+        r0[0] = self.rows_ptr[J]
+        nr[0] = <int>(self.rows_ptr[J + 1] - r0[0])
+        return &self.X[self.x_ptr[J]]
+
     cdef void _solve(self, double* x, double* tmp) noexcept nogil:
         # Panels of BLAS_SOLVE_FROM columns or more by BLAS-2 (dtrsv, dgemv);
         # narrower ones, most of them, by plain loops: a BLAS call costs more
@@ -697,11 +706,7 @@ cdef class CholeskyFactor:
         cdef double* X
         cdef char* diag = b"U" if self.ldl else b"N"
         for J in range(self.ns):
-            f = self.start[J]
-            w = <int>(self.start[J + 1] - f)
-            r0 = self.rows_ptr[J]
-            nr = <int>(self.rows_ptr[J + 1] - r0)
-            X = &self.X[self.x_ptr[J]]
+            X = self._panel(J, &f, &w, &r0, &nr)
             below = nr - w
             if w >= BLAS_SOLVE_FROM:
                 dtrsv(b"L", b"N", diag, &w, X, &nr, &x[f], &inc)
@@ -720,11 +725,7 @@ cdef class CholeskyFactor:
             for i in range(self.n):
                 x[i] /= self.D[i]
         for J in range(self.ns - 1, -1, -1):
-            f = self.start[J]
-            w = <int>(self.start[J + 1] - f)
-            r0 = self.rows_ptr[J]
-            nr = <int>(self.rows_ptr[J + 1] - r0)
-            X = &self.X[self.x_ptr[J]]
+            X = self._panel(J, &f, &w, &r0, &nr)
             below = nr - w
             if w >= BLAS_SOLVE_FROM:
                 if below > 0:
