@@ -313,11 +313,11 @@ def report_motion(frames, title: str, names) -> None:
             prepared = [variants[fmt][1] for variants in per_frame]
             start, done, found = time.perf_counter(), 0, True
             for p in prepared:
-                found = found and qpsolvers.solve_problem(p, solver=name, **kwargs).found
+                # A format that fails a frame does not count (it could fail fast).
+                found = qpsolvers.solve_problem(p, solver=name, **kwargs).found
                 done += 1
-                if time.perf_counter() - start > SLOW_PASS:
+                if not found or time.perf_counter() - start > SLOW_PASS:
                     break
-            # A format that fails a frame does not count (it could fail fast).
             elapsed = (time.perf_counter() - start) / done if found else np.inf
             peers[name] = min(peers.get(name, np.inf), elapsed)
     fastest_name = min(peers, key=peers.get)

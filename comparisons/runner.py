@@ -56,6 +56,26 @@ def solve_once(
         return None, time.perf_counter() - start, text
 
 
+def faster_variant(problem: qpsolvers.Problem, solver: str, settings: dict) -> qpsolvers.Problem:
+    """The problem in the solver's faster input format (``solvers.variants``).
+
+    The cross-check runs each solver on one format; for the peers with two
+    backends it is the faster by one call in each after a warm one (the
+    gaps that matter are 2-25x, beyond a single call's noise). A format
+    that fails counts as infinitely slow.
+    """
+    options = solver_table.variants(problem, solver)
+    if len(options) == 1:
+        return options[0][1]
+    best, best_time = options[0][1], np.inf
+    for _, candidate in options:
+        solve_once(candidate, solver, settings)  # pays the backend's set-up
+        sol, elapsed, _ = solve_once(candidate, solver, settings)
+        if sol is not None and sol.found and elapsed < best_time:
+            best, best_time = candidate, elapsed
+    return best
+
+
 def run_problem(
     bp: BenchProblem,
     configs: list[tuple[str, str]],
@@ -90,7 +110,7 @@ def run_problem(
         if reason is None and solver not in prepared:
             # Of a peer with two backends, the faster on this problem.
             settings = solver_table.settings_for(solver, label, time_limit)
-            prepared[solver] = solver_table.faster_variant(bp.problem, solver, settings)
+            prepared[solver] = faster_variant(bp.problem, solver, settings)
     for r in range(repeats):
         k = r % len(configs)
         for solver, label in configs[k:] + configs[:k]:

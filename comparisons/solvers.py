@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import importlib
 import sys
-import time
-import warnings
 
 import numpy as np
 import qpsolvers
@@ -258,30 +256,3 @@ def variants(problem: qpsolvers.Problem, solver: str) -> list[tuple[str, qpsolve
         formats = ("sparse",) if given_sparse else ("dense", "sparse")
         return [(fmt, prepare(problem, solver, fmt)) for fmt in formats]
     return [(MATRIX_FORMAT.get(solver, "native"), prepare(problem, solver))]
-
-
-def faster_variant(problem: qpsolvers.Problem, solver: str, settings: dict) -> qpsolvers.Problem:
-    """The problem in the solver's faster input format, by one call in each after a warm one.
-
-    The cross-check runs each solver on one format; for the peers of
-    ``TWO_BACKENDS`` it is the faster here (the gaps that matter are 2-25x,
-    beyond a single call's noise). Failures count as infinitely slow.
-    """
-    options = variants(problem, solver)
-    if len(options) == 1:
-        return options[0][1]
-    best, best_time = options[0][1], np.inf
-    for _, candidate in options:
-        elapsed = np.inf
-        for _ in range(2):  # the first call pays the backend's set-up
-            start = time.perf_counter()
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    found = qpsolvers.solve_problem(candidate, solver=solver, **settings).found
-            except Exception:  # a failing format is not chosen
-                found = False
-            elapsed = time.perf_counter() - start if found else np.inf
-        if elapsed < best_time:
-            best, best_time = candidate, elapsed
-    return best

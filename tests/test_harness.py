@@ -374,7 +374,7 @@ def test_peers_with_two_backends_are_timed_in_both_formats():
     assert all(np.isfinite(times[n][0]) and times[n][0] > 0.0 for n in names)
     if "piqp" in names:
         assert won["piqp"][0] in ("dense", "sparse")
-        chosen = solvers.faster_variant(problem, "piqp", solvers.settings_for("piqp", "high"))
+        chosen = runner.faster_variant(problem, "piqp", solvers.settings_for("piqp", "high"))
         assert spa.issparse(chosen.P) == spa.issparse(chosen.A)  # one of the two formats
         assert qpsolvers.solve_problem(chosen, solver="piqp").found
 
