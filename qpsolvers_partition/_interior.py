@@ -48,8 +48,8 @@ from ._alm import _equilibrated, _with_sparse_P, dense_equilibrated
 from ._box import Partition
 from ._crossover import crossover
 from ._interior_system import newton_system
-from ._kkt import cholesky, cholesky_solve
-from ._polish import candidate_partitions, polish, polish_preconditioned
+from ._kkt import cholesky, cholesky_solve, clip_to_box
+from ._polish import _free_slacks, candidate_partitions, refine_on_partition, solve_on_partition
 from ._proximal import _farkas, recession_direction
 from ._residuals import partition_residual
 
@@ -291,24 +291,32 @@ def _dense(qp):
 def _polished(qp, x: np.ndarray, y: np.ndarray, part: Partition, tol: float, s, system, reg):
     """((residual, x, y, partition) of the best polish within tol or None, iterate's residual).
 
-    Each candidate partition is polished by :func:`polish` (a factorisation
-    of its own KKT matrix) and, where that misses tol by less than
-    ``NEAR_MISS``, again by refinement on the Newton system factored with
-    the partition's weights (``_partition_inverse``), which gets closer
-    where the fresh factor rounds worse (cond(P) = 1e16:
-    ``wide_curvature_problem(32)``, 4e-12 against 2e-16). A polish that
-    leaves the box or does not converge is not retried: in the Maros and
-    wide-curvature problems the retry never found those (13 of 13).
+    Each candidate partition's KKT system is solved twice at most, in the
+    order of :func:`_partition_solves`, the second only where the first
+    misses tol by less than ``NEAR_MISS``, or where the refinement on the
+    method's own factor fails (it may be that factor's fault). A solution
+    that leaves the box, or that converges and misses tol by more, ends the
+    candidate: the other solve's differs by rounding (GOULDQP2: 8 wrong
+    partitions, each dismissed by the first); so does a fresh factor that
+    refines to no solution (in the Maros and wide-curvature problems the
+    retry never found one, 13 of 13).
     """
     res = partition_residual(qp, x, y, part)
     found = None
     for candidate in candidate_partitions(qp, x, part, True, res):
         best = None
-        for solve in (polish, _preconditioned(s, system, reg)):
+        for solve in _partition_solves(qp, candidate, s, system, reg):
             solved = solve(qp, x, candidate, y)
-            pres = np.inf if solved is None else partition_residual(qp, *solved, candidate)
+            if solved is None and solve is solve_on_partition:
+                break  # a singular, inconsistent system (QBANDM, QSCSD6): refined, no better
+            if solved is None:
+                continue
+            x_box = clip_to_box(solved[0], qp.lb, qp.ub)
+            if x_box is None:
+                break
+            pres = partition_residual(qp, x_box, solved[1], candidate)
             if pres <= tol:
-                best = (pres, *solved, candidate)
+                best = (pres, x_box, solved[1], candidate)
             if pres <= tol or pres > NEAR_MISS:
                 break
         if best is not None and (found is None or best[0] < found[0]):
@@ -318,14 +326,28 @@ def _polished(qp, x: np.ndarray, y: np.ndarray, part: Partition, tol: float, s, 
     return found, res
 
 
-def _preconditioned(s: _Scaled, system, reg: float):
-    """:func:`polish_preconditioned` on the Newton system refactored for the partition."""
+def _partition_solves(qp, part: Partition, s: _Scaled, system, reg: float) -> tuple:
+    """The two solves of the KKT system on ``part``, box aside: the one to try first first.
 
-    def solve(qp, x: np.ndarray, part: Partition, y: np.ndarray):
+    Refinement on the Newton system refactored with the partition's weights
+    (``_partition_inverse``: the order and analysis the method already has)
+    costs one factorisation of K; a fresh factorisation of the partition's
+    own system (``solve_on_partition``) an ordering and an LU as well:
+    STCQP1 5.6 against 35 ms. The fresh one comes first where free slacks
+    leave its system (their rows' multipliers from one division, the rest
+    solved without them: QGROW7, 15 and 22 pass qpbenchmark's absolute gap
+    of terms of 1e8 with its answers, not with the refined ones). Each
+    rounds differently where the other rounds worse (cond(P) = 1e16:
+    ``wide_curvature_problem(32)``, 4e-12 against 2e-16 by refinement).
+    """
+
+    def refined(qp, x: np.ndarray, part: Partition, y: np.ndarray):
         inverse = _partition_inverse(s, system, reg, part)
-        return None if inverse is None else polish_preconditioned(qp, x, part, y, inverse)
+        return None if inverse is None else refine_on_partition(qp, x, part, y, inverse)
 
-    return solve
+    if _free_slacks(qp, part.free) is not None:
+        return solve_on_partition, refined
+    return refined, solve_on_partition
 
 
 def _partition_inverse(s: _Scaled, system, reg: float, part: Partition):

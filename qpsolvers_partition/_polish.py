@@ -50,18 +50,18 @@ def polish(
     return None if x is None else (x, solved[1])
 
 
-def polish_preconditioned(
+def refine_on_partition(
     qp: BoxQP, x: np.ndarray, part: Partition, y: np.ndarray, approximate_inverse
 ) -> tuple | None:
-    """:func:`polish` by iterative refinement from (x, y), without a factorisation of its own.
+    """:func:`solve_on_partition` by iterative refinement from (x, y), without a factorisation.
 
     ``approximate_inverse`` maps a residual of the whole KKT system (n + m,
     zero on the fixed variables) to a correction; the interior point
     method's factorisation with the partition's weights is one
     (``_interior._partition_inverse``: a factorisation in the order and
     analysis it already has, its own rounding, not the fresh factor's of
-    :func:`polish`). The answer passes the same refinement test as
-    :func:`polish`'s and must lie in the box; None otherwise.
+    :func:`solve_on_partition`). The answer passes the same refinement test
+    as that function's; None otherwise. The free variables may leave the box.
     """
     free = part.free
     index = np.flatnonzero(free)
@@ -92,8 +92,7 @@ def polish_preconditioned(
         cols, rows, a = slacks
         y[rows] = -qp.q[cols] / a
         _slacks_from_their_rows(x, qp.A[rows], qp.b[rows], cols, a)
-    x = clip_to_box(x, qp.lb, qp.ub)
-    return None if x is None else (x, y)
+    return x, y
 
 
 class _PartitionMatrix:

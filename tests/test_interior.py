@@ -25,7 +25,7 @@ from qpsolvers_partition._interior_system import (
     SparseSchurNewton,
     newton_system,
 )
-from qpsolvers_partition._polish import polish_preconditioned, solve_on_partition
+from qpsolvers_partition._polish import refine_on_partition, solve_on_partition
 from qpsolvers_partition._validation import normalize
 
 PEER = "clarabel" if "clarabel" in qpsolvers.available_solvers else None
@@ -66,7 +66,7 @@ def test_wide_curvature_problem_solved_after_the_dual_iteration(seed):
     # Lagrangian (known failures until sessions 17 and 21); the interior
     # point method, the last resort's first attempt, finds the partition.
     # Seed 32's polish is found only by refinement on the method's own
-    # factorisation (``_polish.polish_preconditioned``): the partition's
+    # factorisation (``_polish.refine_on_partition``): the partition's
     # fresh LU refines to no solution there.
     problem = wide_curvature_problem(seed)
     sol = solve(problem)
@@ -479,7 +479,7 @@ def test_the_preconditioned_polish_agrees_with_the_factored_one(seed, sparse, di
     y = y_star + 1e-3 * rng.standard_normal(m)
     weights = np.where(part.free, 1e-9, 1e9)
     K = np.block([[P + np.diag(weights), A.T], [A, -1e-9 * np.eye(m)]])
-    fast = polish_preconditioned(qp, x, part, y, spla.splu(spa.csc_matrix(K)).solve)
+    fast = refine_on_partition(qp, x, part, y, spla.splu(spa.csc_matrix(K)).solve)
     slow = solve_on_partition(qp, x, part, y)
     assert fast is not None and slow is not None
     assert np.abs(fast[0] - slow[0]).max() <= 1e-12
@@ -491,17 +491,56 @@ def test_the_preconditioned_polish_agrees_with_the_factored_one(seed, sparse, di
 def test_a_useless_approximate_inverse_gives_no_polish():
     qp = normalize(np.eye(3), np.ones(3), A=np.ones((1, 3)), b=np.ones(1))
     part = Partition(np.zeros(3, dtype=bool), np.zeros(3, dtype=bool))
-    assert polish_preconditioned(qp, np.zeros(3), part, np.zeros(1), lambda r: 0.0 * r) is None
+    assert refine_on_partition(qp, np.zeros(3), part, np.zeros(1), lambda r: 0.0 * r) is None
+
+
+def _counting_solves(monkeypatch, refined_fails: bool = False) -> list:
+    """Patch the two partition solves of ``_interior`` to log 'fresh' or 'refined' calls."""
+    calls = []
+    fresh, refined = _interior.solve_on_partition, _interior.refine_on_partition
+
+    def counted_fresh(*args):
+        calls.append("fresh")
+        return fresh(*args)
+
+    def counted_refined(*args):
+        calls.append("refined")
+        return None if refined_fails else refined(*args)
+
+    monkeypatch.setattr(_interior, "solve_on_partition", counted_fresh)
+    monkeypatch.setattr(_interior, "refine_on_partition", counted_refined)
+    return calls
 
 
 def test_a_polish_at_rounding_ends_the_candidates(monkeypatch):
     # QGROW7: its iterate's partition polishes to 1e-16, and the snapped
-    # candidate (5 ms of LU, no better) is not tried; the refinement on the
-    # interior point method's factorisation is a fallback only.
-    calls = []
-    polish = _interior.polish
-    monkeypatch.setattr(_interior, "polish", lambda *args: calls.append(1) or polish(*args))
-    monkeypatch.setattr(_interior, "polish_preconditioned", lambda *args: calls.append(2))
+    # candidate (5 ms of LU, no better) is not tried. Its free slacks leave
+    # the fresh factorisation's system, which therefore comes first; the
+    # refinement on the interior point method's factorisation is not needed.
+    calls = _counting_solves(monkeypatch)
     sol = solve(maros.load(names=["QGROW7"])[0].problem)
     assert sol.found and sol.extras["safeguards"] == ["interior_point", "exact_polish"]
-    assert calls == [1]
+    assert calls == ["fresh"]
+
+
+def test_without_free_slacks_the_refinement_on_the_methods_factor_comes_first(monkeypatch):
+    # CVXQP1_S (no free slacks): one refinement on the Newton system with the
+    # partition's weights polishes it, and no fresh ordering and LU is paid.
+    calls = _counting_solves(monkeypatch)
+    bench = maros.load(names=["CVXQP1_S"])[0]
+    sol = solve(bench.problem)
+    assert sol.found and sol.extras["safeguards"] == ["interior_point", "exact_polish"]
+    assert calls == ["refined"]
+    # The reference objective is printed to three decimals.
+    assert abs(sol.obj + bench.r - bench.ref_obj) <= 5e-4
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
+def test_a_failed_refinement_hands_the_partition_to_the_fresh_factorisation(monkeypatch):
+    # The refinement's failure may be its approximate inverse's, not the
+    # partition's: the fresh factorisation still polishes it.
+    calls = _counting_solves(monkeypatch, refined_fails=True)
+    bench = maros.load(names=["CVXQP1_S"])[0]
+    sol = solve(bench.problem)
+    assert sol.found and calls == ["refined", "fresh"]
+    assert max(sol.primal_residual(), sol.dual_residual()) <= 1e-9
