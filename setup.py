@@ -25,6 +25,11 @@ setup(
                 ["qpsolvers_partition/_sparse_ldl.pyx"],
                 optional=True,
             ),
+            Extension(
+                "qpsolvers_partition._ordering",
+                ["qpsolvers_partition/_ordering.pyx"],
+                optional=True,
+            ),
         ],
         language_level=3,
     )

@@ -17,9 +17,12 @@ import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 
 try:
+    from ._ordering import approximate_minimum_degree  # noqa: F401 (fill_reducing_order's)
     from ._sparse_ldl import SupernodalCholesky, SymbolicLDL
 except ImportError:  # not built: SuperLU's LU alone
     SupernodalCholesky = SymbolicLDL = None
+from ._kkt import LDL_FIRST_MIN
+from ._sparse_schur import fill_reducing_order
 
 # Changed diagonal entries up to which a step reuses the last factor, the
 # residual (relative to the largest term of the system) such a solve must
@@ -127,11 +130,18 @@ class NewtonSystem:
         options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         self._factored, self._columns = None, {}
         try:
-            if self.order is None:
+            large = self.pattern.shape[0] >= LDL_FIRST_MIN
+            if self.order is None and SymbolicLDL is not None and large:
+                # Large: an order of the compiled factorisation's own, not
+                # SuperLU's LU (STCQP1, order 6149: 22.5 ms, 15 of them its
+                # minimum degree; CVXQP2_L: 0.27 s against 0.16 s).
+                self._reorder(fill_reducing_order(self.pattern)[0])
+            elif self.order is None:
                 K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
                 lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", **options)
                 self._solve = lu.solve
-                self._reorder(lu)
+                if np.array_equal(lu.perm_r, lu.perm_c):  # diagonal pivots: an order
+                    self._reorder(np.argsort(lu.perm_c))
                 return True
             lu = None
             if isinstance(self._symbolic, SupernodalCholesky):
@@ -198,11 +208,8 @@ class NewtonSystem:
                 w = w + solve(residual)
         return None
 
-    def _reorder(self, lu) -> None:
-        """Keep the symmetric order of ``lu`` (rows and columns alike: diagonal pivots)."""
-        if not np.array_equal(lu.perm_r, lu.perm_c):
-            return
-        order = np.argsort(lu.perm_c)
+    def _reorder(self, order: np.ndarray) -> None:
+        """Keep a symmetric order, and the compiled analysis of K in it."""
         # Entry positions as data, offset by one: an explicit 0 could be dropped.
         tagged = spa.csc_matrix(
             (np.arange(1.0, self.base.size + 1.0), self.pattern.indices, self.pattern.indptr)

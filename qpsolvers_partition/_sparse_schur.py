@@ -31,9 +31,10 @@ import scipy.sparse.linalg as spla
 from ._kkt import RANK_TOL, SPARSE_MIN_ROWS, gram_dense_by_a_column
 
 try:
+    from ._ordering import approximate_minimum_degree
     from ._sparse_ldl import SupernodalCholesky, SymbolicLDL
 except ImportError:  # not built: SuperLU's LU alone
-    SupernodalCholesky = SymbolicLDL = None
+    SupernodalCholesky = SymbolicLDL = approximate_minimum_degree = None
 
 # The switch from the dense S, measured on this machine (one BLAS thread; a
 # whole step: build S, factor, solve, 80% of the variables free):
@@ -56,6 +57,12 @@ except ImportError:  # not built: SuperLU's LU alone
 # factorisation wins by far anyway. Random patterns with 2 to 6 nonzeros per
 # column of A thereby stay dense (sparse 7-1650 ms against dense 3-235 ms).
 SPARSE_FLOP_COST = 10.0
+
+# Flops of a factor per off-diagonal entry of its pattern from which SuperLU's
+# minimum degree order is tried beside the approximate one
+# (:func:`fill_reducing_order`): its 0.1-0.3 us per entry against about a
+# nanosecond per flop of each of the method's ten or more factorisations.
+SECOND_OPINION_FLOPS = 200.0
 
 # Diagonal pivots (L D L'). relax=1, no relaxed supernodes, measured faster:
 # 16 ms instead of 26 ms per factorisation of CONT-050's S, 31 instead of 48
@@ -169,7 +176,7 @@ def _gram_analysis(A: spa.csc_matrix) -> tuple | None:
 def symmetric_analysis(pattern: spa.csc_matrix) -> tuple:
     """(order, analysis, flops) of a symmetric pattern.
 
-    The order is SuperLU's minimum degree on it; the analysis that of the
+    The order is :func:`fill_reducing_order`'s; the analysis that of the
     compiled factorisations in that order (None where they are not built):
     :class:`SymbolicLDL`'s, or :class:`SupernodalCholesky`'s where the
     columns of L are long (``SymbolicLDL.supernodal``); flops sum_j |L_j|^2
@@ -183,27 +190,58 @@ def symmetric_analysis(pattern: spa.csc_matrix) -> tuple:
     if SymbolicLDL is None:
         lu = spla.splu(pattern, permc_spec="MMD_AT_PLUS_A", **SYMMETRIC)
         counts = np.diff(spa.csc_matrix(lu.L).indptr).astype(float)
-        flops, perm, analysis = float(counts @ counts), lu.perm_c, None
-    else:
+        order = np.empty(m, dtype=int)
+        order[lu.perm_c] = np.arange(m)
+        return order, None, float(counts @ counts)
+    order, analysis = fill_reducing_order(pattern)
+    flops = analysis.flops + 2.0 * analysis.nnz + m
+    if analysis.supernodal:
+        # The same fill in the tree's postorder, where supernodes merge.
+        order = order[analysis.postorder()]
+        triangle = _triangle(pattern, order)
+        symbolic = SymbolicLDL(triangle.indptr, triangle.indices)
+        analysis = SupernodalCholesky(symbolic, triangle.indptr, triangle.indices)
+    return order, analysis, flops
+
+
+def fill_reducing_order(pattern: spa.csc_matrix) -> tuple:
+    """(order, SymbolicLDL in that order) of a symmetric pattern (diagonal stored).
+
+    Approximate minimum degree (``_ordering``), and where its factor is heavy
+    for the pattern's size, SuperLU's multiple minimum degree as a second
+    opinion, the fewer flops kept. Minimum degree orders of grids differ by
+    their ties: CONT-100's A A' 1.09e8 flops by the one, 0.78e8 by the
+    other, CONT-300's 2.45e9 and 2.54e9. MMD is the slower by 3-7x (STCQP1's
+    K: 25 against 3.6 ms), and by 3000x beside dense rows (BOYD1's K: 21 s
+    against 7 ms), hence only without them and where a factorisation costs
+    ``SECOND_OPINION_FLOPS`` flops per entry of the pattern or more.
+    """
+    m = pattern.shape[0]
+    offdiagonal = pattern.nnz - m
+    order = approximate_minimum_degree(pattern.indptr, pattern.indices)
+    analysis = _symbolic(pattern, order)
+    degrees = np.diff(pattern.indptr) - 1
+    if (
+        analysis.flops >= SECOND_OPINION_FLOPS * max(offdiagonal, 1)
+        and not (degrees > max(16.0, 10.0 * np.sqrt(m))).any()
+    ):
         # SuperLU orders before it factors: its incomplete factor with all
         # but the diagonal dropped gives the same order for a tenth of the
         # time (CONT-200: 0.05 against 0.53 s; CONT-300 0.13 against 1.96 s).
         perm = spla.spilu(
             pattern, permc_spec="MMD_AT_PLUS_A", drop_tol=0.5, fill_factor=1.0, **SYMMETRIC
         ).perm_c
-    order = np.empty(m, dtype=int)
-    order[perm] = np.arange(m)
-    if SymbolicLDL is not None:
-        triangle = _triangle(pattern, order)
-        analysis = SymbolicLDL(triangle.indptr, triangle.indices)
-        flops = analysis.flops + 2.0 * analysis.nnz + m
-        if analysis.supernodal:
-            # The same fill in the tree's postorder, where supernodes merge.
-            order = order[analysis.postorder()]
-            triangle = _triangle(pattern, order)
-            symbolic = SymbolicLDL(triangle.indptr, triangle.indices)
-            analysis = SupernodalCholesky(symbolic, triangle.indptr, triangle.indices)
-    return order, analysis, flops
+        other = np.empty(m, dtype=int)
+        other[perm] = np.arange(m)
+        alternative = _symbolic(pattern, other)
+        if alternative.flops < analysis.flops:
+            order, analysis = other, alternative
+    return order, analysis
+
+
+def _symbolic(pattern: spa.csc_matrix, order: np.ndarray):
+    triangle = _triangle(pattern, order)
+    return SymbolicLDL(triangle.indptr, triangle.indices)
 
 
 def _triangle(pattern: spa.csc_matrix, order: np.ndarray) -> spa.csc_matrix:
