@@ -333,7 +333,10 @@ def _partition_solves(qp, part: Partition, s: _Scaled, system, reg: float) -> tu
     (``_partition_inverse``: the order and analysis the method already has)
     costs one factorisation of K; a fresh factorisation of the partition's
     own system (``solve_on_partition``) an ordering and an LU as well:
-    STCQP1 5.6 against 35 ms. The fresh one comes first where free slacks
+    STCQP1 5.6 against 35 ms. The fresh one comes first on small (dense)
+    problems, where its LU costs microseconds and the refinement on a
+    regularised K can creep (HS51: 50 steps, 0.8 against 1.7 ms a solve),
+    and where free slacks
     leave its system (their rows' multipliers from one division, the rest
     solved without them: QGROW7, 15 and 22 pass qpbenchmark's absolute gap
     of terms of 1e8 with its answers, not with the refined ones). Each
@@ -345,7 +348,7 @@ def _partition_solves(qp, part: Partition, s: _Scaled, system, reg: float) -> tu
         inverse = _partition_inverse(s, system, reg, part)
         return None if inverse is None else refine_on_partition(qp, x, part, y, inverse)
 
-    if _free_slacks(qp, part.free) is not None:
+    if qp.n + qp.m <= DENSE_MAX or _free_slacks(qp, part.free) is not None:
         return solve_on_partition, refined
     return refined, solve_on_partition
 

@@ -512,6 +512,15 @@ def _counting_solves(monkeypatch, refined_fails: bool = False) -> list:
     return calls
 
 
+def test_a_small_problem_is_polished_by_a_fresh_factorisation_first(monkeypatch):
+    # CVXQP1_S (n + m = 150): the partition's dense LU costs microseconds,
+    # the refinement on the method's regularised factor more.
+    calls = _counting_solves(monkeypatch)
+    sol = solve(maros.load(names=["CVXQP1_S"])[0].problem)
+    assert sol.found and calls == ["fresh"]
+    assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
+
+
 def test_a_polish_at_rounding_ends_the_candidates(monkeypatch):
     # QGROW7: its iterate's partition polishes to 1e-16, and the snapped
     # candidate (5 ms of LU, no better) is not tried. Its free slacks leave
@@ -524,15 +533,16 @@ def test_a_polish_at_rounding_ends_the_candidates(monkeypatch):
 
 
 def test_without_free_slacks_the_refinement_on_the_methods_factor_comes_first(monkeypatch):
-    # CVXQP1_S (no free slacks): one refinement on the Newton system with the
-    # partition's weights polishes it, and no fresh ordering and LU is paid.
+    # CVXQP2_M (n = 1000, no free slacks): one refinement on the Newton
+    # system with the partition's weights polishes it, and no fresh ordering
+    # and LU is paid.
     calls = _counting_solves(monkeypatch)
-    bench = maros.load(names=["CVXQP1_S"])[0]
+    bench = maros.load(names=["CVXQP2_M"])[0]
     sol = solve(bench.problem)
     assert sol.found and sol.extras["safeguards"] == ["interior_point", "exact_polish"]
     assert calls == ["refined"]
-    # The reference objective is printed to three decimals.
-    assert abs(sol.obj + bench.r - bench.ref_obj) <= 5e-4
+    # The reference objective is printed to two decimals.
+    assert abs(sol.obj + bench.r - bench.ref_obj) <= 5e-3
     assert max(sol.primal_residual(), sol.dual_residual(), sol.duality_gap()) <= 1e-9
 
 
@@ -540,7 +550,7 @@ def test_a_failed_refinement_hands_the_partition_to_the_fresh_factorisation(monk
     # The refinement's failure may be its approximate inverse's, not the
     # partition's: the fresh factorisation still polishes it.
     calls = _counting_solves(monkeypatch, refined_fails=True)
-    bench = maros.load(names=["CVXQP1_S"])[0]
+    bench = maros.load(names=["CVXQP2_M"])[0]
     sol = solve(bench.problem)
     assert sol.found and calls == ["refined", "fresh"]
     assert max(sol.primal_residual(), sol.dual_residual()) <= 1e-9
