@@ -129,14 +129,15 @@ class NewtonSystem:
         # Quasi-definite: diagonal pivots in a symmetric fill-reducing order.
         options = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         self._factored, self._columns = None, {}
+        large = self.pattern.shape[0] >= LDL_FIRST_MIN
+        if self.order is None and SymbolicLDL is not None and large:
+            # Large: an order of the compiled factorisation's own, not
+            # SuperLU's LU (STCQP1, order 6149: 22.5 ms, 15 of them its
+            # minimum degree; CVXQP2_L: 0.27 s against 0.16 s). Outside the
+            # try: a RuntimeError here is not a singular K.
+            self._reorder(fill_reducing_order(self.pattern)[0])
         try:
-            large = self.pattern.shape[0] >= LDL_FIRST_MIN
-            if self.order is None and SymbolicLDL is not None and large:
-                # Large: an order of the compiled factorisation's own, not
-                # SuperLU's LU (STCQP1, order 6149: 22.5 ms, 15 of them its
-                # minimum degree; CVXQP2_L: 0.27 s against 0.16 s).
-                self._reorder(fill_reducing_order(self.pattern)[0])
-            elif self.order is None:
+            if self.order is None:
                 K = spa.csc_matrix((data, self.pattern.indices, self.pattern.indptr))
                 lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", **options)
                 self._solve = lu.solve

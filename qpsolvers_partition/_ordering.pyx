@@ -118,10 +118,12 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
         pe[i] = pfree
         for p in range(Ap[i], Ap[i + 1]):
             j = Ai[p]
-            if j != i:
+            if j != i and mark[j] != i + 1:  # duplicates once (a degree past n overran head)
+                mark[j] = i + 1
                 iw[pfree] = j
                 pfree += 1
         ln[i] = pfree - pe[i]
+    stamp = n + 1  # above every mark left here
     dense_nodes = []
     for i in range(n):
         if ln[i] > threshold:
@@ -138,8 +140,10 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
         _link(i, deg, head, nxt, prv, degree)
 
     while nel < n - ndense:
-        while head[mindeg] == -1:
+        while mindeg < n and head[mindeg] == -1:
             mindeg += 1
+        if head[mindeg] == -1:  # no variable left to eliminate: counts out of step (a bug)
+            raise RuntimeError("approximate minimum degree lost count of its variables")
         me = head[mindeg]
         _unlink(me, head, nxt, prv, degree)
         nvpiv = nv[me]
@@ -247,7 +251,13 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
                 continue
             if deg < degree[i]:
                 degree[i] = deg
-            if pn >= p3:  # nothing dropped (not expected): move the list out of place
+            if pn >= p3:  # nothing dropped (only if unsymmetric): move the list out of place
+                if pfree + nkept + 1 > iwlen:
+                    iwlen = 2 * (pfree + nkept + 1)
+                    grown = np.empty(iwlen, dtype=np.intp)
+                    grown[:pfree] = iw_array[:pfree]
+                    iw_array = grown
+                    iw = iw_array
                 for kk in range(nkept):
                     iw[pfree + 1 + kk] = iw[p1 + kk]
                 p1 = pfree

@@ -63,6 +63,11 @@ SPARSE_FLOP_COST = 10.0
 # (:func:`fill_reducing_order`): its 0.1-0.3 us per entry against about a
 # nanosecond per flop of each of the method's ten or more factorisations.
 SECOND_OPINION_FLOPS = 200.0
+# ... and up to which density of L: denser, MMD works on a near-dense
+# elimination graph (a review's random sparse KKT matrix of order 5322, L 9%
+# dense: 1.3 s against AMD's 0.03 s, for the same flops); grids' factors,
+# where the orders differ, are sparser (CONT-100's A A' 1.5%, CONT-050's 3.4%).
+SECOND_OPINION_MAX_DENSITY = 0.05
 
 # Diagonal pivots (L D L'). relax=1, no relaxed supernodes, measured faster:
 # 16 ms instead of 26 ms per factorisation of CONT-050's S, 31 instead of 48
@@ -213,18 +218,18 @@ def fill_reducing_order(pattern: spa.csc_matrix) -> tuple:
     their ties: CONT-100's A A' 1.09e8 flops by the one, 0.78e8 by the
     other, CONT-300's 2.45e9 and 2.54e9. MMD is the slower by 3-7x (STCQP1's
     K: 25 against 3.6 ms), and by 3000x beside dense rows (BOYD1's K: 21 s
-    against 7 ms), hence only without them and where a factorisation costs
-    ``SECOND_OPINION_FLOPS`` flops per entry of the pattern or more.
+    against 7 ms), hence only without them, where a factorisation costs
+    ``SECOND_OPINION_FLOPS`` flops per entry of the pattern or more, and
+    where L is at most ``SECOND_OPINION_MAX_DENSITY`` dense.
     """
     m = pattern.shape[0]
     offdiagonal = pattern.nnz - m
     order = approximate_minimum_degree(pattern.indptr, pattern.indices)
     analysis = _symbolic(pattern, order)
     degrees = np.diff(pattern.indptr) - 1
-    if (
-        analysis.flops >= SECOND_OPINION_FLOPS * max(offdiagonal, 1)
-        and not (degrees > max(16.0, 10.0 * np.sqrt(m))).any()
-    ):
+    heavy = analysis.flops >= SECOND_OPINION_FLOPS * max(offdiagonal, 1)
+    sparse = analysis.nnz <= SECOND_OPINION_MAX_DENSITY * m * m / 2.0
+    if heavy and sparse and not (degrees > max(16.0, 10.0 * np.sqrt(m))).any():
         # SuperLU orders before it factors: its incomplete factor with all
         # but the diagonal dropped gives the same order for a tenth of the
         # time (CONT-200: 0.05 against 0.53 s; CONT-300 0.13 against 1.96 s).

@@ -87,6 +87,31 @@ def test_an_unsymmetric_pattern_still_gives_a_permutation():
     assert is_permutation(amd(M.indptr, M.indices), 60)
 
 
+def test_repeated_entries_count_once():
+    # Outside the contract, but once wrote past the degree lists (a review's
+    # fuzz): column 0 lists node 1 sixteen times, a degree of 16 for n = 2.
+    order = amd(np.array([0, 16, 17]), np.array([1] * 16 + [0]))
+    assert is_permutation(order, 2)
+    n = 60
+    indices = np.concatenate([[(i + 1) % n] * 70 for i in range(n)])
+    assert is_permutation(amd(np.arange(0, 70 * n + 1, 70), indices), n)
+
+
+def test_lists_that_drop_nothing_move_out_of_place_within_the_workspace():
+    # An unsymmetric pattern (a review's reproducer) whose lists keep every
+    # entry after a step: once copied past the end of the workspace. A clique
+    # of 40, and two hubs, each listing 30 nodes that list the clique only.
+    clique, targets = 40, 30
+    columns = [[j for j in range(clique) if j != i] for i in range(clique)]
+    for _ in range(2):
+        first = len(columns) + 1
+        columns.append(list(range(first, first + targets)))
+        columns += [list(range(clique)) for _ in range(targets)]
+    indptr = np.concatenate([[0], np.cumsum([len(c) for c in columns])])
+    for _ in range(20):
+        assert is_permutation(amd(indptr, np.concatenate(columns)), len(columns))
+
+
 @pytest.mark.parametrize(
     "indptr, indices, message",
     [
@@ -98,6 +123,18 @@ def test_an_unsymmetric_pattern_still_gives_a_permutation():
 def test_a_malformed_pattern_is_refused(indptr, indices, message):
     with pytest.raises(ValueError, match=message):
         amd(np.array(indptr), np.array(indices))
+
+
+def test_no_second_opinion_on_a_dense_factor(monkeypatch):
+    # Where L is dense, MMD works on a near-dense graph for orders that agree.
+    pattern = symmetric(spa.random(300, 300, 0.05, random_state=2)) + 300 * spa.eye(300)
+    pattern = spa.csc_matrix(pattern)
+    calls = []
+    monkeypatch.setattr(_sparse_schur, "SECOND_OPINION_FLOPS", 0.0)
+    monkeypatch.setattr(_sparse_schur.spla, "spilu", lambda *a, **k: calls.append(1))
+    order, analysis = _sparse_schur.fill_reducing_order(pattern)
+    assert analysis.nnz > _sparse_schur.SECOND_OPINION_MAX_DENSITY * 300 * 300 / 2
+    assert is_permutation(order, 300) and calls == []
 
 
 def test_the_second_opinion_keeps_the_order_with_fewer_flops(monkeypatch):
