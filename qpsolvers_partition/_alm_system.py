@@ -16,13 +16,10 @@ import numpy as np
 import scipy.sparse as spa
 import scipy.sparse.linalg as spla
 
-try:
-    from ._ordering import approximate_minimum_degree  # noqa: F401 (fill_reducing_order's)
-    from ._sparse_ldl import SupernodalCholesky, SymbolicLDL
-except ImportError:  # not built: SuperLU's LU alone
-    SupernodalCholesky = SymbolicLDL = None
 from ._kkt import LDL_FIRST_MIN
-from ._sparse_schur import fill_reducing_order
+
+# None where the kernels (the L D L' and its ordering) are not built: SuperLU alone.
+from ._sparse_schur import SupernodalCholesky, SymbolicLDL, fill_reducing_order
 
 # Changed diagonal entries up to which a step reuses the last factor, the
 # residual (relative to the largest term of the system) such a solve must

@@ -336,10 +336,10 @@ def _partition_solves(qp, part: Partition, s: _Scaled, system, reg: float) -> tu
     STCQP1 5.6 against 35 ms. The fresh one comes first on small (dense)
     problems, where its LU costs microseconds and the refinement on a
     regularised K can creep (HS51: 50 steps, 0.8 against 1.7 ms a solve),
-    and where free slacks
-    leave its system (their rows' multipliers from one division, the rest
-    solved without them: QGROW7, 15 and 22 pass qpbenchmark's absolute gap
-    of terms of 1e8 with its answers, not with the refined ones). Each
+    and where free slacks leave its system (their rows' multipliers from one
+    division, the rest solved without them: QGROW7, 15 and 22 pass
+    qpbenchmark's absolute gap of terms of 1e8 with its answers, not with
+    the refined ones). Each
     rounds differently where the other rounds worse (cond(P) = 1e16:
     ``wide_curvature_problem(32)``, 4e-12 against 2e-16 by refinement).
     """

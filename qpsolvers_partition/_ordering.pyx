@@ -173,24 +173,21 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
         p = pe[me]
         for kk in range(p, p + ln[me]):
             e = iw[kk]
-            if kk < p + elen[me]:
+            if kk < p + elen[me]:  # an element: its variables, and it is absorbed
                 if kind[e] != ELEMENT:
                     continue
-                for q in range(pe[e], pe[e] + ln[e]):
-                    i = iw[q]
-                    if nv[i] > 0:
-                        degme += nv[i]
-                        nv[i] = -nv[i]
-                        iw[pfree] = i
-                        pfree += 1
-                        _unlink(i, head, nxt, prv, degree)
+                p1, p2 = pe[e], pe[e] + ln[e]
                 kind[e] = DEAD
-            elif nv[e] > 0:
-                degme += nv[e]
-                nv[e] = -nv[e]
-                iw[pfree] = e
-                pfree += 1
-                _unlink(e, head, nxt, prv, degree)
+            else:  # a variable: itself
+                p1, p2 = kk, kk + 1
+            for q in range(p1, p2):
+                i = iw[q]
+                if nv[i] > 0:
+                    degme += nv[i]
+                    nv[i] = -nv[i]
+                    iw[pfree] = i
+                    pfree += 1
+                    _unlink(i, head, nxt, prv, degree)
         pme2 = pfree
         kind[me], pe[me], ln[me], elen[me] = ELEMENT, pme1, pme2 - pme1, 0
 
