@@ -49,6 +49,23 @@ cdef inline void _link(Py_ssize_t i, Py_ssize_t d, Py_ssize_t[::1] head, Py_ssiz
     degree[i] = d
 
 
+cdef inline Py_ssize_t _emit(Py_ssize_t x, Py_ssize_t[::1] order, Py_ssize_t k,
+                             Py_ssize_t[::1] chain_next) noexcept:
+    """Put x and the variables merged into it at positions k, k + 1, ...; the next k."""
+    while x != -1:
+        order[k] = x
+        k += 1
+        x = chain_next[x]
+    return k
+
+
+def _grown(iw, Py_ssize_t used, Py_ssize_t size):
+    """A workspace of ``size`` entries starting with the first ``used`` of ``iw``."""
+    grown = np.empty(size, dtype=np.intp)
+    grown[:used] = iw[:used]
+    return grown
+
+
 def _compacted(iw, pe, ln, kind):
     """(iw, pfree) with the live lists moved to the front, in their order."""
     live = np.flatnonzero((np.asarray(kind) != DEAD) & (np.asarray(pe) >= 0))
@@ -148,11 +165,7 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
         _unlink(me, head, nxt, prv, degree)
         nvpiv = nv[me]
         nel += nvpiv
-        x = me
-        while x != -1:
-            order[k_out] = x
-            k_out += 1
-            x = chain_next[x]
+        k_out = _emit(me, order, k_out, chain_next)
         nv[me] = -nvpiv
 
         # Room for the new element and for lists moved out of place.
@@ -161,9 +174,7 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
             iw_array, pfree = _compacted(iw_array, pe_array, ln_array, kind_array)
             if pfree + need > iwlen:
                 iwlen = 2 * (pfree + need)
-                grown = np.empty(iwlen, dtype=np.intp)
-                grown[:pfree] = iw_array[:pfree]
-                iw_array = grown
+                iw_array = _grown(iw_array, pfree, iwlen)
             iw = iw_array
 
         # The new element L_me: me's variables and those of its elements,
@@ -237,11 +248,7 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
             nkept = pn - p1
             if nkept == 0:
                 # Next to me alone: eliminated with it, at no fill.
-                x = i
-                while x != -1:
-                    order[k_out] = x
-                    k_out += 1
-                    x = chain_next[x]
+                k_out = _emit(i, order, k_out, chain_next)
                 nel += nvi
                 degme -= nvi
                 nv[i], kind[i], pe[i] = 0, DEAD, -1
@@ -251,9 +258,7 @@ def approximate_minimum_degree(indptr, indices, double dense=10.0):
             if pn >= p3:  # nothing dropped (only if unsymmetric): move the list out of place
                 if pfree + nkept + 1 > iwlen:
                     iwlen = 2 * (pfree + nkept + 1)
-                    grown = np.empty(iwlen, dtype=np.intp)
-                    grown[:pfree] = iw_array[:pfree]
-                    iw_array = grown
+                    iw_array = _grown(iw_array, pfree, iwlen)
                     iw = iw_array
                 for kk in range(nkept):
                     iw[pfree + 1 + kk] = iw[p1 + kk]
