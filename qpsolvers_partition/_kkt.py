@@ -426,10 +426,13 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
         for e in epsilons:
             yield from _regularised_solvers(K, e * signs, dense)
 
+    drifted: list = []
     for solve, rowwise_tol in solvers():
-        best = refine(K, absK, solve, rhs, start, rowwise_tol)
+        best = refine(K, absK, solve, rhs, start, rowwise_tol, drifted)
         if best is not None:
             return best[:k], best[k:]
+        if drifted:  # inconsistent: no other factorisation refines to a solution
+            return None
     return None
 
 
@@ -514,18 +517,31 @@ def _sparse_schur_solvers(h: np.ndarray, A_F, c: float):
 
 
 def refine(
-    K, absK, solve, rhs: np.ndarray, start: np.ndarray, rowwise_tol: float = np.inf
+    K,
+    absK,
+    solve,
+    rhs: np.ndarray,
+    start: np.ndarray,
+    rowwise_tol: float = np.inf,
+    drifted: list | None = None,
 ) -> np.ndarray | None:
     """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1.
 
     The best iterate, once it meets ``REFINE_TOL`` normwise and every row
-    its own terms to ``rowwise_tol``; else None.
+    its own terms to ``rowwise_tol``; else None, after appending True to
+    ``drifted`` (when given) if the system proved inconsistent
+    (:func:`_drifting`).
     """
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
-    best_normwise, history = np.inf, []
+    best_normwise, history, path = np.inf, [], []
     for step in range(REFINE_STEPS):
         residual = rhs - K @ sol
         error_rows = np.abs(residual)
+        path.append((float(error_rows.max(initial=0.0)), float(np.abs(sol).max(initial=0.0))))
+        if _drifting(path):
+            if drifted is not None:
+                drifted.append(True)
+            break
         size = absK @ np.abs(sol) + np.abs(rhs)
         normwise = float(error_rows.max(initial=0.0)) / max(1.0, float(size.max(initial=0.0)))
         # Past REFINE_TOL (normwise), refine on while the rows' own errors
@@ -562,6 +578,24 @@ def refine(
 # steps, then 9.6e-15).
 RATE_STEPS = 5
 RATE_ABOVE = 10.0
+
+
+def _drifting(path: list) -> bool:
+    """Whether the solution doubled over ``RATE_STEPS`` steps and the residual did not halve.
+
+    ``path`` holds (max |residual|, max |solution|) per step. On a singular,
+    inconsistent system the regularised inverse moves the solution along the
+    null space by a constant amount a step, and the residual stays at the
+    least-squares one: the residual relative to the growing terms then falls
+    as 1/k, slowly enough to look like convergence to :func:`_out_of_reach`
+    (QBANDM's wrong partitions: 9.8e-4 absolute for 50 steps while max |x|
+    went from 840 to 2e8, 3 ms a polish). A converging refinement shrinks its
+    residual at its rate and leaves the solution where it is.
+    """
+    if len(path) <= RATE_STEPS:
+        return False
+    (r_then, s_then), (r_now, s_now) = path[-1 - RATE_STEPS], path[-1]
+    return s_now > 2.0 * s_then and r_now > 0.5 * r_then
 
 
 def _out_of_reach(history: list, steps_left: int) -> bool:

@@ -151,8 +151,7 @@ def _solve_on_partition(qp: BoxQP, x: np.ndarray, part: Partition, y, augmented:
     free = part.free
     x = x.copy()
     x[~free] = np.where(part.lower, qp.lb, qp.ub)[~free]
-    A, b = qp.A, qp.b
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    A, b, absA = qp.A, qp.b, qp.abs_A
     live = np.asarray(absA[:, free].sum(axis=1)).ravel() > 0.0
     if not live.all():
         if y is None:
@@ -210,9 +209,7 @@ def _free_slacks(qp: BoxQP, free: np.ndarray) -> tuple | None:
     """
     A = qp.A
     # Stored zeros are not entries (a = 0 would divide).
-    counts = np.asarray((A != 0.0).sum(axis=0)).ravel()
-    flat = _without_curvature(qp)
-    candidate = free & flat & (counts == 1)
+    candidate = free & qp.flat & (qp.column_counts == 1)
     if not candidate.any():
         return None
     cols = np.flatnonzero(candidate)
@@ -228,22 +225,6 @@ def _free_slacks(qp: BoxQP, free: np.ndarray) -> tuple | None:
     if not alone.any():
         return None
     return cols[alone], rows[alone], entries[alone]
-
-
-def curved_variables(P) -> np.ndarray:
-    """The curved variables: rows of P (dense or sparse) that are not zero."""
-    if spa.issparse(P):
-        return np.flatnonzero(abs(P).max(axis=1).toarray().ravel() > 0.0)
-    return np.flatnonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0)
-
-
-def _without_curvature(qp: BoxQP) -> np.ndarray:
-    """Variables whose column of P is zero."""
-    if qp.diag is not None:
-        return qp.diag == 0.0
-    flat = np.ones(qp.n, dtype=bool)
-    flat[curved_variables(qp.P)] = False
-    return flat
 
 
 def _without_free_slacks(qp: BoxQP, x, part: Partition, y, augmented: bool, cols, rows, a):

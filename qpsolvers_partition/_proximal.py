@@ -58,9 +58,9 @@ from ._active_set import (
 )
 from ._alm import solve_alm
 from ._box import Partition
-from ._polish import POLISH_BELOW, candidate_partitions, curved_variables, polish
+from ._polish import POLISH_BELOW, candidate_partitions, polish
 from ._residuals import partition_residual
-from ._validation import SINGULAR_TOL, BoxQP
+from ._validation import SINGULAR_TOL, BoxQP, curved_variables
 
 # rho relative to the largest curvature of the working form (max P_ii for a
 # diagonal P, at least 1 for a lifted dense one, 1 when P = 0). The first
@@ -335,8 +335,7 @@ def _inner_settings(qp: BoxQP, settings: Settings, x: np.ndarray, res: float) ->
     ``stalled``). The answer is still accepted only on the original problem's
     residuals at ``tol``.
     """
-    A = qp.A
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    absA = qp.abs_A
     size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
     target = min(max(res, settings.tol), INNER_MAX)
     eps_abs = max(settings.eps_abs, INNER_ABS * target * size)
@@ -493,7 +492,7 @@ def _farkas(qp: BoxQP, w: np.ndarray) -> np.ndarray | None:
     if not np.isfinite(size) or size == 0.0:
         return None
     w = without_noise(w / size)
-    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    absA = qp.abs_A
     margin = certificate_margin(qp.A, absA, qp.b, qp.lb, qp.ub, w)
     return w if margin > CERTIFICATE_MARGIN else None
 
@@ -526,8 +525,7 @@ def feasible_ray(qp: BoxQP, d: np.ndarray) -> np.ndarray | None:
     if not np.isfinite(size) or size == 0.0:
         return None
     d = d / size
-    A = qp.A
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    A, absA = qp.A, qp.abs_A
     if (np.abs(A @ d) > RAY_TOL * (absA @ np.ones(qp.n))).any():
         return None
     if (np.isfinite(qp.lb) & (d < -RAY_TOL)).any() or (np.isfinite(qp.ub) & (d > RAY_TOL)).any():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as spa
 
 from ._box import Partition
 from ._newton import _lean  # the compiled kernel, or None where it is not built
@@ -22,8 +21,7 @@ def kkt_point(
     when the caller already has them.
     """
     if products is None:
-        A = qp.A
-        absA = abs(A) if spa.issparse(A) else np.abs(A)
+        A, absA = qp.A, qp.abs_A
         products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
     z_box, terms = _point_terms(qp, x, y, fixed, products)
     return z_box, _residuals_of(terms)
@@ -77,8 +75,7 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     duality gap cannot see when the other bound is infinite, and each row's
     residual relative to its own terms (``row_residual``).
     """
-    A = qp.A
-    absA = abs(A) if spa.issparse(A) else np.abs(A)
+    A, absA = qp.A, qp.abs_A
     products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
     z_box, terms = _point_terms(qp, x, y, ~part.free, products)
     kkt = _residuals_of(terms)
@@ -118,7 +115,7 @@ def row_residual(absA, residual: np.ndarray, b: np.ndarray, x: np.ndarray) -> fl
 
 def rows_met(qp: BoxQP, x: np.ndarray, tol: float) -> bool:
     """Whether A x = b holds to ``tol`` relative to the rows' largest term."""
-    absA = abs(qp.A) if spa.issparse(qp.A) else np.abs(qp.A)
+    absA = qp.abs_A
     size = max(1.0, float((absA @ np.abs(x) + np.abs(qp.b)).max(initial=0.0)))
     return float(np.abs(qp.A @ x - qp.b).max(initial=0.0)) <= tol * size
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as spa
@@ -85,6 +86,37 @@ class BoxQP:
     @property
     def m(self) -> int:
         return self.b.shape[0]
+
+    # The structure below is the problem's, not a partition's: the polish
+    # and its residual tests took it afresh per candidate (QBANDM: 3 ms of a
+    # failed candidate's 11). Fields are never changed in place
+    # (``dataclasses.replace`` makes a new problem, with its own).
+
+    @cached_property
+    def abs_A(self):
+        """|A|, dense or sparse as A."""
+        return abs(self.A) if spa.issparse(self.A) else np.abs(self.A)
+
+    @cached_property
+    def column_counts(self) -> np.ndarray:
+        """Entries per column of A (stored zeros are not entries)."""
+        return np.asarray((self.A != 0.0).sum(axis=0)).ravel()
+
+    @cached_property
+    def flat(self) -> np.ndarray:
+        """Variables whose column of P is zero."""
+        if self.diag is not None:
+            return self.diag == 0.0
+        flat = np.ones(self.n, dtype=bool)
+        flat[curved_variables(self.P)] = False
+        return flat
+
+
+def curved_variables(P) -> np.ndarray:
+    """The curved variables: rows of P (dense or sparse) that are not zero."""
+    if spa.issparse(P):
+        return np.flatnonzero(abs(P).max(axis=1).toarray().ravel() > 0.0)
+    return np.flatnonzero(np.abs(P).max(axis=1, initial=0.0) > 0.0)
 
 
 def refuse_complex(v, name: str) -> None:

@@ -720,3 +720,57 @@ def test_refinement_stops_when_its_rate_cannot_reach_the_tolerance():
         return 0.5 * residual
 
     assert _kkt.refine(K, abs(K), fast, np.ones(3), start) is not None
+
+
+def test_refinement_stops_when_it_drifts_on_an_inconsistent_system():
+    # K = diag(1, 0), rhs = (1, 1e-3): no solution. The regularised inverse
+    # moves x_2 by 1e-3 / eps a step while the residual stays at 1e-3; the
+    # residual relative to the growing terms falls as 1/k, which the rate
+    # test alone followed for all REFINE_STEPS steps (QBANDM's wrong
+    # partitions). The drift is reported, and refined_solve then tries no
+    # other factorisation.
+    from qpsolvers_partition import _kkt
+
+    K = spa.diags([1.0, 0.0], format="csc")
+    eps = 1e-12
+    calls = []
+
+    def regularised(residual):
+        calls.append(1)
+        return residual / (K.diagonal() + eps)
+
+    drifted: list = []
+    start = np.array([1.0, 1e3])
+    assert _kkt.refine(K, abs(K), regularised, np.array([1.0, 1e-3]), start, np.inf, drifted) is None
+    assert drifted == [True]
+    assert len(calls) <= _kkt.RATE_STEPS + 1
+
+    calls.clear()
+    consistent: list = []  # the same system with a solution: refined as before
+    sol = _kkt.refine(K, abs(K), regularised, np.array([1.0, 0.0]), start, np.inf, consistent)
+    assert sol is not None and sol[0] == 1.0 and not consistent
+
+
+def test_an_inconsistent_partition_system_costs_one_factorisation(monkeypatch):
+    from qpsolvers_partition import _kkt
+
+    rng = np.random.default_rng(3)
+    k, m = 40, 30
+    A = spa.random(m, k, density=0.2, random_state=rng, format="csc") + spa.eye(m, k)
+    A = spa.csc_matrix(spa.vstack([A, A[0]]))  # a repeated row ...
+    H = spa.diags(rng.uniform(1.0, 2.0, k)) @ spa.eye(k)
+    top = rng.standard_normal(k)
+    bottom = A @ rng.standard_normal(k)
+    bottom[-1] += 1e-3  # ... with another right-hand side: inconsistent
+    made = []
+    original = _kkt._regularised_solvers
+
+    def counted(*args):
+        for solver in original(*args):
+            made.append(1)
+            yield solver
+
+    monkeypatch.setattr(_kkt, "_regularised_solvers", counted)
+    start = np.zeros(k + m + 1)
+    assert _kkt.refined_solve(spa.csc_matrix(H), A, top, bottom, start) is None
+    assert len(made) == 1
