@@ -217,13 +217,17 @@ REFINE_STEPS = 50
 # Growth of the normwise residual past its smallest at which refinement stops.
 DIVERGED = 100.0
 REFINE_TOL = 1e-14
-# The factorisations of the regularised (quasi-definite) K tried in turn
-# from LDL_FIRST_MIN rows: L D L' in a symmetric fill-reducing order
-# (diagonal pivots), then LU with partial pivoting, whose fill is larger (the
-# lifted KKT matrix of 2000 sparse inequalities: 1.5 s against 0.07 s) but
-# whose refinement ends closer to rounding on ill-conditioned systems (CVXQP1_M
-# through the augmented Lagrangian, K of order 1500: an absolute duality gap
-# of 1.2e-9 after the L D L', below 1e-9 after the LU). Below, the LU alone.
+# SuperLU's factorisations of the regularised (quasi-definite) K, tried in
+# turn: L D L' in a symmetric fill-reducing order (diagonal pivots), then LU
+# with partial pivoting, whose fill is larger (the lifted KKT matrix of 2000
+# sparse inequalities: 1.5 s against 0.07 s; QGROW22's polish, order 1198:
+# 7.5 against 2.6 ms) but whose refinement can end closer to rounding on
+# ill-conditioned systems (once measured: CVXQP1_M through the augmented
+# Lagrangian, K of order 1500, an absolute duality gap of 1.2e-9 after the
+# L D L' and below 1e-9 after the LU; the L D L' has come first at every
+# order since session 24, and test_alm's CVXQP1_M passes through it). From LDL_FIRST_MIN rows
+# the compiled L D L' comes before both, and the Newton system's first
+# factorisation is its own (``_alm_system``).
 LDL_FIRST_MIN = 4000
 # Up to this order a dense (H_FF, A_F) system is refined with LAPACK's LU.
 DENSE_REFINE_MAX = 300
@@ -462,8 +466,7 @@ def _regularised_solvers(K, shift: np.ndarray, dense: bool):
             yield solve, np.inf
         return
     regularised = spa.csc_matrix(K + spa.diags(shift))
-    ldl_first = K.shape[0] >= LDL_FIRST_MIN
-    for options in REFINE_FACTORS if ldl_first else REFINE_FACTORS[1:]:
+    for options in REFINE_FACTORS:
         # A polish can try several factorisations of seconds each (the
         # proximal loop on 4000 infeasible rows: 37 s a polish).
         _deadline.check()
