@@ -30,6 +30,11 @@ setup(
                 ["qpsolvers_partition/_ordering.pyx"],
                 optional=True,
             ),
+            Extension(
+                "qpsolvers_partition._equilibration",
+                ["qpsolvers_partition/_equilibration.pyx"],
+                optional=True,
+            ),
         ],
         language_level=3,
     )

@@ -57,6 +57,11 @@ from ._crossover import crossover
 from ._polish import POLISH_BELOW, candidate_partitions, polish
 from ._residuals import partition_residual
 
+try:
+    from ._equilibration import ruiz_scales
+except ImportError:  # not built: the numpy loop
+    ruiz_scales = None
+
 # Penalties relative to the largest diagonal entry of P: the bound penalty
 # tau and the row penalty sigma start at SIGMA_START and grow by
 # SIGMA_GROWTH while a residual does not shrink by SIGMA_CONTRACTION, up to
@@ -348,7 +353,8 @@ def _equilibrated(P, A):
     at a time. The steps scale the entries' magnitudes in place, in the
     order of the matrix products (so D and E are the same to the last bit):
     with a product of sparse matrices per step they took 20 ms of a 29 ms
-    solve of TAME (n = 2).
+    solve of TAME (n = 2). The steps run in the compiled kernel where it is
+    built (``_equilibration.pyx``: STCQP1 11 -> 2 ms), else in numpy.
     """
     n, m = P.shape[0], A.shape[0]
     D, E = np.ones(n), np.ones(m)
@@ -357,6 +363,33 @@ def _equilibrated(P, A):
     P.sum_duplicates()
     A.sum_duplicates()
     rows_of_A = spa.csr_matrix(A)
+    if ruiz_scales is not None:
+        ruiz_scales(*_magnitudes(P), *_magnitudes(A), *_magnitudes(rows_of_A), D, E, RUIZ_STEPS)
+    else:
+        _ruiz_steps(P, A, rows_of_A, D, E)
+    return _scaled(P, D, D), _scaled(A, E, D), D, E
+
+
+def _scaled(M: spa.csc_matrix, left: np.ndarray, right: np.ndarray) -> spa.csc_matrix:
+    """diag(left) M diag(right) as the products of sparse matrices give it, without them.
+
+    Each entry (left_i M_ij) right_j, sorted, entries that round to zero
+    dropped (as the products drop them): 1.5 of STCQP1's 3.4 ms.
+    """
+    scaled = spa.csc_matrix((M.data.copy(), M.indices.copy(), M.indptr.copy()), shape=M.shape)
+    scaled.data = (left[M.indices] * M.data) * right[outer_indices(M)]
+    scaled.eliminate_zeros()
+    scaled.sort_indices()
+    return scaled
+
+
+def _magnitudes(M) -> tuple:
+    """(indptr, indices, |data|) of a compressed matrix, the indices as the kernel's np.intp."""
+    return M.indptr.astype(np.intp), M.indices.astype(np.intp), np.abs(M.data)
+
+
+def _ruiz_steps(P, A, rows_of_A, D: np.ndarray, E: np.ndarray) -> None:
+    """``RUIZ_STEPS`` steps on D and E in place, in numpy (``_equilibration.ruiz_scales``)."""
     p_rows, p_cols, p_abs = P.indices, outer_indices(P), np.abs(P.data)
     a_rows, a_cols, a_abs = A.indices, outer_indices(A), np.abs(A.data)
     r_rows, r_cols, r_abs = outer_indices(rows_of_A), rows_of_A.indices, np.abs(rows_of_A.data)
@@ -368,9 +401,6 @@ def _equilibrated(P, A):
         rows = _segment_max((E[r_rows] * r_abs) * D[r_cols], rows_of_A.indptr)
         D /= np.sqrt(np.where(cols > 0.0, cols, 1.0))
         E /= np.sqrt(np.where(rows > 0.0, rows, 1.0))
-    Ps = spa.csc_matrix(spa.diags(D) @ P @ spa.diags(D))
-    As = spa.csc_matrix(spa.diags(E) @ A @ spa.diags(D))
-    return Ps, As, D, E
 
 
 def dense_equilibrated(P: np.ndarray, A: np.ndarray):

@@ -554,3 +554,56 @@ def test_a_failed_refinement_hands_the_partition_to_the_fresh_factorisation(monk
     sol = solve(bench.problem)
     assert sol.found and calls == ["refined", "fresh"]
     assert max(sol.primal_residual(), sol.dual_residual()) <= 1e-9
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_equilibration_is_the_numpy_loop_to_the_last_bit(seed):
+    # The Ruiz steps in _equilibration.pyx and in numpy, and the scaled
+    # matrices built entry by entry against the products of sparse matrices:
+    # magnitudes over 20 orders, empty rows and columns, explicit zeros,
+    # duplicates (summed first) and entries whose scaled value underflows.
+    from qpsolvers_partition import _alm
+
+    if _alm.ruiz_scales is None:
+        pytest.skip("the compiled kernels are not built")
+    rng = np.random.default_rng(seed)
+    n, m = 60, 25
+    F = spa.random(n, n, density=0.05, random_state=rng, format="coo")
+    F.data *= 10.0 ** rng.uniform(-10, 10, F.nnz)
+    P = spa.lil_matrix(F + F.T)
+    P[3, 3] = 0.0  # a zero diagonal entry
+    A = spa.random(m, n, density=0.1, random_state=rng, format="coo")
+    A.data *= 10.0 ** rng.uniform(-10, 10, A.nnz)
+    A = spa.lil_matrix(A)
+    A[m - 1, :] = 0.0  # an empty row
+    A[:, 2] = 0.0
+    A[0, 2] = 1e-300  # with a scale of 1e-200 below: underflows to a dropped 0
+    P = spa.csc_matrix(P)
+    A = spa.csc_matrix(A)
+    P.data[0] = 0.0  # an explicit zero
+    # A duplicate of the last entry of a column j (summed before the steps).
+    j = int(np.flatnonzero(np.diff(A.indptr) > 0)[-1])
+    end = A.indptr[j + 1]
+    A = spa.csc_matrix(
+        (np.insert(A.data, end, 2.0), np.insert(A.indices, end, A.indices[end - 1]),
+         np.concatenate([A.indptr[: j + 1], A.indptr[j + 1 :] + 1])),
+        shape=(m, n),
+    )  # fmt: skip
+    assert not A.has_canonical_format
+    Ps, As, D, E = _alm._equilibrated(P, A)
+
+    P0, A0 = spa.csc_matrix(P, copy=True), spa.csc_matrix(A, copy=True)
+    P0.sum_duplicates()
+    A0.sum_duplicates()
+    D0, E0 = np.ones(n), np.ones(m)
+    _alm._ruiz_steps(P0, A0, spa.csr_matrix(A0), D0, E0)
+    assert np.array_equal(D, D0) and np.array_equal(E, E0)
+    tiny = D.copy()
+    tiny[2] = 1e-200
+    for M, left, right, scaled in ((P0, D, D, Ps), (A0, E, D, As), (A0, E, tiny, None)):
+        expected = spa.csc_matrix(spa.diags(left) @ M @ spa.diags(right))
+        got = _alm._scaled(M, left, right) if scaled is None else scaled
+        assert scaled is not None or expected.nnz < M.nnz  # the underflow was dropped
+        assert np.array_equal(got.indptr, expected.indptr)
+        assert np.array_equal(got.indices, expected.indices)
+        assert np.array_equal(got.data, expected.data)

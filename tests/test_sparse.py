@@ -741,7 +741,8 @@ def test_refinement_stops_when_it_drifts_on_an_inconsistent_system():
 
     drifted: list = []
     start = np.array([1.0, 1e3])
-    assert _kkt.refine(K, abs(K), regularised, np.array([1.0, 1e-3]), start, np.inf, drifted) is None
+    rhs = np.array([1.0, 1e-3])
+    assert _kkt.refine(K, abs(K), regularised, rhs, start, np.inf, drifted) is None
     assert drifted == [True]
     assert len(calls) <= _kkt.RATE_STEPS + 1
 
