@@ -291,7 +291,11 @@ def definite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix
     leaves the verdict, and the error messages, to the dense analysis.
     """
     P = _symmetric_part(P, symmetry_tol)
-    lu = None if P is None else _positive_ldl(P)
+    # A row without entries is a zero pivot: no factorisation to find it
+    # (LP-like problems, mostly such rows: QSCSD8 1.2 ms).
+    if P is None or (np.diff(P.indptr) == 0).any():
+        return None
+    lu = _positive_ldl(P)
     if lu is None:
         return None
     n = P.shape[0]

@@ -775,3 +775,32 @@ def test_an_inconsistent_partition_system_costs_one_factorisation(monkeypatch):
     start = np.zeros(k + m + 1)
     assert _kkt.refined_solve(spa.csc_matrix(H), A, top, bottom, start) is None
     assert len(made) == 1
+
+
+def test_a_sparse_P_with_an_empty_row_is_not_factored_to_find_it_singular(monkeypatch):
+    # Large LP-like P (curvature on a few variables): the definiteness test
+    # stops at the empty rows, and the semidefinite one factors the rest.
+    from qpsolvers_partition import _sparse_curvature as sc
+    from qpsolvers_partition._validation import SINGULAR_TOL, SYMMETRY_TOL
+
+    n = 600
+    diagonal = np.zeros(n)
+    diagonal[:50] = np.linspace(1.0, 2.0, 50)
+    P = spa.diags(diagonal, format="csc") + spa.csc_matrix(
+        ([0.1, 0.1], ([0, 1], [1, 0])), shape=(n, n)
+    )
+    P.eliminate_zeros()
+    factored = []
+    original = sc._positive_ldl
+
+    def counted(M):
+        factored.append(M.shape[0])
+        return original(M)
+
+    monkeypatch.setattr(sc, "_positive_ldl", counted)
+    assert sc.definite_part(P, SYMMETRY_TOL, SINGULAR_TOL) is None
+    assert factored == []
+    assert sc.semidefinite_part(P, SYMMETRY_TOL, SINGULAR_TOL) is not None
+    assert factored == [50]
+    qp = normalize(P, np.ones(n), A=np.ones((1, n)), b=np.ones(1), lb=np.zeros(n))
+    assert qp.singular and spa.issparse(qp.P)
