@@ -473,16 +473,19 @@ def _step(s: _Scaled, system, reg: float, p: _Point, r: _Residuals):
     if not _factor(s, system, reg, weights):
         return None
     solve = _refined_solver(s, system, weights)
+    complementarity_l, complementarity_u = p.sl * p.zl, p.su * p.zu
 
     def direction(target: float, cl, cu) -> tuple:
-        # Complementarity rows s z + ds z + s dz = target - corrections.
-        tl = np.where(L, (target - p.sl * p.zl - cl - p.zl * r.rl) / sl, 0.0)
-        tu = np.where(U, (target - p.su * p.zu - cu + p.zu * r.ru) / su, 0.0)
+        # Complementarity rows s z + ds z + s dz = target - corrections
+        # (each right-hand side computed once, in the order of the terms).
+        rest_l, rest_u = target - complementarity_l - cl, target - complementarity_u - cu
+        tl = np.where(L, (rest_l - p.zl * r.rl) / sl, 0.0)
+        tu = np.where(U, (rest_u + p.zu * r.ru) / su, 0.0)
         dx, dy = solve(-r.rd + tl - tu, -r.rp)
         dsl = np.where(L, dx + r.rl, 0.0)
         dsu = np.where(U, -dx - r.ru, 0.0)
-        dzl = np.where(L, (target - p.sl * p.zl - cl - p.zl * dsl) / sl, 0.0)
-        dzu = np.where(U, (target - p.su * p.zu - cu - p.zu * dsu) / su, 0.0)
+        dzl = np.where(L, (rest_l - p.zl * dsl) / sl, 0.0)
+        dzu = np.where(U, (rest_u - p.zu * dsu) / su, 0.0)
         return dx, dy, dsl, dsu, dzl, dzu
 
     _, _, dsl, dsu, dzl, dzu = direction(0.0, 0.0, 0.0)
@@ -530,5 +533,9 @@ def _max_step(pairs, fraction: float) -> float:
     for v, dv in pairs:
         falling = dv < 0.0
         if falling.any():
-            step = min(step, fraction * float(np.min(-v[falling] / dv[falling])))
+            # min(-v / dv) over the falling entries, as -max(v / dv): the same
+            # numbers (IEEE division is odd in each argument), without two
+            # gathers of the falling entries.
+            ratio = np.divide(v, dv, out=np.full(v.shape, -np.inf), where=falling)
+            step = min(step, fraction * -float(ratio.max()))
     return step
