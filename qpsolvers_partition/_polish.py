@@ -207,19 +207,12 @@ def _free_slacks(qp: BoxQP, free: np.ndarray) -> tuple | None:
     inequalities: a KKT matrix of order 1000 + active rows instead of
     3000 + 2000).
     """
-    A = qp.A
     # Stored zeros are not entries (a = 0 would divide).
     candidate = free & qp.flat & (qp.column_counts == 1)
     if not candidate.any():
         return None
     cols = np.flatnonzero(candidate)
-    if spa.issparse(A):
-        A_c = spa.csc_matrix(A[:, cols])
-        A_c.eliminate_zeros()
-        rows, entries = A_c.indices, A_c.data
-    else:  # a dense A: no sparse matrix for a few columns (0.2 ms, an IK-sized polish's half)
-        rows = np.argmax(A[:, cols] != 0.0, axis=0)
-        entries = A[rows, cols]
+    rows, entries = (v[cols] for v in qp.lone_entries)
     # One per row: a row with two free slacks is left as it is.
     alone = np.bincount(rows, minlength=qp.m)[rows] == 1
     if not alone.any():

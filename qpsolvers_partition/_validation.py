@@ -103,6 +103,20 @@ class BoxQP:
         return np.asarray((self.A != 0.0).sum(axis=0)).ravel()
 
     @cached_property
+    def lone_entries(self) -> tuple[np.ndarray, np.ndarray]:
+        """(row, entry) of each column of A with one entry; -1 and 0 for the others."""
+        rows, entries = np.full(self.n, -1), np.zeros(self.n)
+        cols = np.flatnonzero(self.column_counts == 1)
+        if cols.size and spa.issparse(self.A):
+            A_c = spa.csc_matrix(self.A[:, cols])
+            A_c.eliminate_zeros()
+            rows[cols], entries[cols] = A_c.indices, A_c.data
+        elif cols.size:
+            rows[cols] = np.argmax(self.A[:, cols] != 0.0, axis=0)
+            entries[cols] = self.A[rows[cols], cols]
+        return rows, entries
+
+    @cached_property
     def flat(self) -> np.ndarray:
         """Variables whose column of P is zero."""
         if self.diag is not None:
