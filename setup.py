@@ -6,8 +6,14 @@ be compiled the package installs anyway and runs the same loops in numpy
 factorisations in SuperLU.
 """
 
+import sys
+
 from Cython.Build import cythonize
 from setuptools import Extension, setup
+
+# The interior point step's loops must round as numpy does, operation by
+# operation: no fused multiply-adds (MSVC does not fuse by default).
+NO_CONTRACTION = [] if sys.platform == "win32" else ["-ffp-contract=off"]
 
 setup(
     ext_modules=cythonize(
@@ -33,6 +39,12 @@ setup(
             Extension(
                 "qpsolvers_partition._equilibration",
                 ["qpsolvers_partition/_equilibration.pyx"],
+                optional=True,
+            ),
+            Extension(
+                "qpsolvers_partition._interior_steps",
+                ["qpsolvers_partition/_interior_steps.pyx"],
+                extra_compile_args=NO_CONTRACTION,
                 optional=True,
             ),
         ],

@@ -53,6 +53,11 @@ from ._polish import _free_slacks, candidate_partitions, refine_on_partition, so
 from ._proximal import _farkas, recession_direction
 from ._residuals import partition_residual
 
+try:
+    from . import _interior_steps as _steps
+except ImportError:  # not built: numpy
+    _steps = None
+
 MAX_ITER = 100
 # Largest n + m solved with dense arrays throughout (sparse inputs densified).
 DENSE_MAX = 300
@@ -466,29 +471,19 @@ def _start(s: _Scaled, system, reg: float) -> _Point | None:
 
 def _step(s: _Scaled, system, reg: float, p: _Point, r: _Residuals):
     """The next iterate (Mehrotra's predictor and corrector, one factorisation), or None."""
-    L, U = s.L, s.U
-    sl = np.where(L, p.sl, 1.0)  # 1 where absent: no division by zero
-    su = np.where(U, p.su, 1.0)
-    weights = np.where(L, p.zl / sl, 0.0) + np.where(U, p.zu / su, 0.0)
+    sl, su, weights = _barrier_weights(s, p)
     if not _factor(s, system, reg, weights):
         return None
     solve = _refined_solver(s, system, weights)
-    complementarity_l, complementarity_u = p.sl * p.zl, p.su * p.zu
+    products = p.sl * p.zl, p.su * p.zu
+    zero = np.zeros(p.x.shape[0])
 
-    def direction(target: float, cl, cu) -> tuple:
-        # Complementarity rows s z + ds z + s dz = target - corrections
-        # (each right-hand side computed once, in the order of the terms).
-        rest_l, rest_u = target - complementarity_l - cl, target - complementarity_u - cu
-        tl = np.where(L, (rest_l - p.zl * r.rl) / sl, 0.0)
-        tu = np.where(U, (rest_u + p.zu * r.ru) / su, 0.0)
-        dx, dy = solve(-r.rd + tl - tu, -r.rp)
-        dsl = np.where(L, dx + r.rl, 0.0)
-        dsu = np.where(U, -dx - r.ru, 0.0)
-        dzl = np.where(L, (rest_l - p.zl * dsl) / sl, 0.0)
-        dzu = np.where(U, (rest_u - p.zu * dsu) / su, 0.0)
-        return dx, dy, dsl, dsu, dzl, dzu
+    def direction(target: float, cl: np.ndarray, cu: np.ndarray) -> tuple:
+        rest_l, rest_u, top = _complementarity_rhs(s, p, r, products, target, cl, cu, sl, su)
+        dx, dy = solve(top, -r.rp)
+        return dx, dy, *_bound_steps(s, p, r, dx, rest_l, rest_u, sl, su)
 
-    _, _, dsl, dsu, dzl, dzu = direction(0.0, 0.0, 0.0)
+    _, _, dsl, dsu, dzl, dzu = direction(0.0, zero, zero)
     a, b = _step_lengths(s, (dsl, dsu, dzl, dzu), p, 1.0)
     mu_aff = float((p.sl + a * dsl) @ (p.zl + b * dzl) + (p.su + a * dsu) @ (p.zu + b * dzu))
     mu_aff /= s.bounds
@@ -507,6 +502,63 @@ def _step(s: _Scaled, system, reg: float, p: _Point, r: _Residuals):
         return None
     # Absent bounds keep slack and multiplier 0 (their steps are 0).
     return p
+
+
+# The step's vector arithmetic: by the compiled loops where they are built
+# (``_interior_steps.pyx``, the same numbers to the last bit), else in numpy.
+# Each numpy expression below is the reference for its loop.
+
+
+def _barrier_weights(s: _Scaled, p: _Point) -> tuple:
+    """(sl, su, weights): the slacks, 1 where a bound is absent, and zl / sl + zu / su."""
+    if _steps is not None:
+        sl, su, weights = (np.empty_like(p.sl) for _ in range(3))
+        _steps.barrier_weights(_mask(s.L), _mask(s.U), p.sl, p.su, p.zl, p.zu, sl, su, weights)
+        return sl, su, weights
+    sl = np.where(s.L, p.sl, 1.0)  # 1 where absent: no division by zero
+    su = np.where(s.U, p.su, 1.0)
+    return sl, su, np.where(s.L, p.zl / sl, 0.0) + np.where(s.U, p.zu / su, 0.0)
+
+
+def _complementarity_rhs(s: _Scaled, p: _Point, r, products, target, cl, cu, sl, su):
+    """(rest_l, rest_u, top) of the complementarity rows s z + ds z + s dz = target - c.
+
+    ``products`` = (sl zl, su zu); rest = target - s z - c (each computed
+    once, in the order of its terms); top, the Newton system's first block
+    with the bound rows eliminated.
+    """
+    comp_l, comp_u = products
+    if _steps is not None:
+        rest_l, rest_u, top = (np.empty_like(p.sl) for _ in range(3))
+        _steps.complementarity_rhs(
+            _mask(s.L), _mask(s.U), target, comp_l, comp_u, cl, cu, p.zl, p.zu,
+            r.rl, r.ru, r.rd, sl, su, rest_l, rest_u, top,
+        )  # fmt: skip
+        return rest_l, rest_u, top
+    rest_l, rest_u = target - comp_l - cl, target - comp_u - cu
+    tl = np.where(s.L, (rest_l - p.zl * r.rl) / sl, 0.0)
+    tu = np.where(s.U, (rest_u + p.zu * r.ru) / su, 0.0)
+    return rest_l, rest_u, -r.rd + tl - tu
+
+
+def _bound_steps(s: _Scaled, p: _Point, r, dx, rest_l, rest_u, sl, su) -> tuple:
+    """(dsl, dsu, dzl, dzu) from dx, 0 where the bound is absent."""
+    if _steps is not None:
+        dsl, dsu, dzl, dzu = (np.empty_like(dx) for _ in range(4))
+        _steps.bound_steps(
+            _mask(s.L), _mask(s.U), dx, r.rl, r.ru, rest_l, rest_u, p.zl, p.zu, sl, su,
+            dsl, dsu, dzl, dzu,
+        )  # fmt: skip
+        return dsl, dsu, dzl, dzu
+    dsl = np.where(s.L, dx + r.rl, 0.0)
+    dsu = np.where(s.U, -dx - r.ru, 0.0)
+    dzl = np.where(s.L, (rest_l - p.zl * dsl) / sl, 0.0)
+    dzu = np.where(s.U, (rest_u - p.zu * dsu) / su, 0.0)
+    return dsl, dsu, dzl, dzu
+
+
+def _mask(mask: np.ndarray) -> np.ndarray:
+    return mask.view(np.uint8)
 
 
 def _step_lengths(s: _Scaled, d: tuple, p: _Point, fraction: float) -> tuple[float, float]:
@@ -531,11 +583,15 @@ def _max_step(pairs, fraction: float) -> float:
     """The largest step in (0, 1] keeping each v + t dv >= 0, times ``fraction`` when blocked."""
     step = 1.0
     for v, dv in pairs:
+        # min(-v / dv) over the falling entries, as -max(v / dv): the same
+        # numbers (IEEE division is odd in each argument).
+        if _steps is not None:
+            top = _steps.largest_ratio(v, dv)
+            if top != -np.inf:
+                step = min(step, fraction * -top)
+            continue
         falling = dv < 0.0
         if falling.any():
-            # min(-v / dv) over the falling entries, as -max(v / dv): the same
-            # numbers (IEEE division is odd in each argument), without two
-            # gathers of the falling entries.
             ratio = np.divide(v, dv, out=np.full(v.shape, -np.inf), where=falling)
             step = min(step, fraction * -float(ratio.max()))
     return step

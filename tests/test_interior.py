@@ -607,3 +607,55 @@ def test_compiled_equilibration_is_the_numpy_loop_to_the_last_bit(seed):
         assert np.array_equal(got.indptr, expected.indptr)
         assert np.array_equal(got.indices, expected.indices)
         assert np.array_equal(got.data, expected.data)
+
+
+def test_compiled_step_arithmetic_is_numpys_to_the_last_bit(monkeypatch):
+    # Each loop of _interior_steps.pyx against its numpy expression, on
+    # vectors with absent bounds, zeros of both signs and wide magnitudes;
+    # then whole solves of three LP-like Maros problems through either.
+    from qpsolvers_partition import _interior as ip
+
+    if ip._steps is None:
+        pytest.skip("the compiled kernels are not built")
+    rng = np.random.default_rng(5)
+    n = 400
+
+    def vector():
+        v = rng.standard_normal(n) * 10.0 ** rng.uniform(-12, 12, n)
+        v[rng.random(n) < 0.05] = 0.0
+        v[rng.random(n) < 0.05] = -0.0
+        return v
+
+    L, U = rng.random(n) < 0.7, rng.random(n) < 0.5
+    s = ip._Scaled(None, None, None, None, None, None, None, L, U, None, None)
+    p = ip._Point(vector(), None, np.abs(vector()), np.abs(vector()), np.abs(vector()),
+                  np.abs(vector()))  # fmt: skip
+    r = ip._Residuals(vector(), None, vector(), vector(), 0.0, 0.0, 0.0, 0.0, 0.0)
+    products = p.sl * p.zl, p.su * p.zu
+    dx, cl, cu = vector(), vector(), vector()
+
+    def both(function, *args):
+        compiled = function(*args)
+        monkeypatch.setattr(ip, "_steps", None)
+        reference = function(*args)
+        monkeypatch.undo()
+        for a, b in zip(compiled, reference, strict=True):
+            assert np.array_equal(np.signbit(a), np.signbit(b))
+            assert np.array_equal(a, b, equal_nan=True)
+        return compiled
+
+    sl, su, _ = both(ip._barrier_weights, s, p)
+    for target in (0.0, 1e-3):
+        args = (s, p, r, products, target, cl, cu, sl, su)
+        rest_l, rest_u, _ = both(ip._complementarity_rhs, *args)
+        both(ip._bound_steps, s, p, r, dx, rest_l, rest_u, sl, su)
+    pairs = ((p.sl, vector()), (p.zu, vector()), (p.zl, np.abs(vector())))
+    both(lambda *a: [np.array([ip._max_step(*a)])], pairs, 0.99)
+
+    for bp in maros.load(4100, {"QBANDM", "GOULDQP3", "QSCSD1"}):
+        compiled = qpsolvers.solve_problem(bp.problem, solver="partition")
+        monkeypatch.setattr(ip, "_steps", None)
+        reference = qpsolvers.solve_problem(bp.problem, solver="partition")
+        monkeypatch.undo()
+        assert np.array_equal(compiled.x, reference.x)
+        assert np.array_equal(compiled.y, reference.y)
