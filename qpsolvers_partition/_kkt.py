@@ -581,24 +581,29 @@ def refine(
 # steps, then 9.6e-15).
 RATE_STEPS = 5
 RATE_ABOVE = 10.0
+# Relative change of the largest residual over RATE_STEPS steps below which
+# a refinement whose solution doubled is drifting (:func:`_drifting`).
+DRIFT_STILL = 0.01
 
 
 def _drifting(path: list) -> bool:
-    """Whether the solution doubled over ``RATE_STEPS`` steps and the residual did not halve.
+    """Whether the solution doubled over ``RATE_STEPS`` steps, its residual standing still.
 
     ``path`` holds (max |residual|, max |solution|) per step. On a singular,
     inconsistent system the regularised inverse moves the solution along the
     null space by a constant amount a step, and the residual stays at the
     least-squares one: the residual relative to the growing terms then falls
     as 1/k, slowly enough to look like convergence to :func:`_out_of_reach`
-    (QBANDM's wrong partitions: 9.8e-4 absolute for 50 steps while max |x|
-    went from 840 to 2e8, 3 ms a polish). A converging refinement shrinks its
-    residual at its rate and leaves the solution where it is.
+    (QBANDM's wrong partitions: 9.8e-4 absolute, to three digits and more,
+    for 50 steps while max |x| went from 840 to 2e8, 3 ms a polish). A
+    converging refinement shrinks its residual at its rate; one whose
+    inverse is too inaccurate moves it about (and may end in ``DIVERGED``):
+    only a residual within ``DRIFT_STILL`` of where it was counts.
     """
     if len(path) <= RATE_STEPS:
         return False
     (r_then, s_then), (r_now, s_now) = path[-1 - RATE_STEPS], path[-1]
-    return s_now > 2.0 * s_then and r_now > 0.5 * r_then
+    return s_now > 2.0 * s_then and abs(r_now - r_then) <= DRIFT_STILL * r_then
 
 
 def _out_of_reach(history: list, steps_left: int) -> bool:

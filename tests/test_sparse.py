@@ -746,6 +746,13 @@ def test_refinement_stops_when_it_drifts_on_an_inconsistent_system():
     assert drifted == [True]
     assert len(calls) <= _kkt.RATE_STEPS + 1
 
+    # Not drift: a residual that moves about (an inaccurate inverse, whose LU
+    # fallback may do better) or one that falls, whatever the solution does.
+    growing = [(r, 2.0**k) for k, r in enumerate([1.0, 3.0, 0.3, 2.0, 0.5, 1.5])]
+    assert not _kkt._drifting(growing)
+    assert not _kkt._drifting([(0.9**k, 2.0**k) for k in range(6)])
+    assert _kkt._drifting([(1.0, 2.0**k) for k in range(6)])
+
     calls.clear()
     consistent: list = []  # the same system with a solution: refined as before
     sol = _kkt.refine(K, abs(K), regularised, np.array([1.0, 0.0]), start, np.inf, consistent)
