@@ -6,16 +6,26 @@ be compiled the package installs anyway and runs the same loops in numpy
 factorisations in SuperLU.
 """
 
-import sys
-
 from Cython.Build import cythonize
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
 
-# The interior point step's loops must round as numpy does, operation by
-# operation: no fused multiply-adds (MSVC does not fuse by default).
-NO_CONTRACTION = [] if sys.platform == "win32" else ["-ffp-contract=off"]
+
+class BuildExt(build_ext):
+    """The interior point step's loops round as numpy does, operation by operation.
+
+    No fused multiply-adds: GCC and Clang are told so; MSVC does not fuse
+    by default (its /fp:precise) and does not know the flag.
+    """
+
+    def build_extension(self, ext):
+        if ext.name.endswith("_interior_steps") and self.compiler.compiler_type != "msvc":
+            ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off"]
+        super().build_extension(ext)
+
 
 setup(
+    cmdclass={"build_ext": BuildExt},
     ext_modules=cythonize(
         [
             Extension(
@@ -44,7 +54,6 @@ setup(
             Extension(
                 "qpsolvers_partition._interior_steps",
                 ["qpsolvers_partition/_interior_steps.pyx"],
-                extra_compile_args=NO_CONTRACTION,
                 optional=True,
             ),
         ],

@@ -354,7 +354,8 @@ def _equilibrated(P, A):
     order of the matrix products (so D and E are the same to the last bit):
     with a product of sparse matrices per step they took 20 ms of a 29 ms
     solve of TAME (n = 2). The steps run in the compiled kernel where it is
-    built (``_equilibration.pyx``: STCQP1 11 -> 2 ms), else in numpy.
+    built (``_equilibration.pyx``; with ``_scaled``, STCQP1 7.4 -> 3.0 ms), else
+    in numpy.
     """
     n, m = P.shape[0], A.shape[0]
     D, E = np.ones(n), np.ones(m)

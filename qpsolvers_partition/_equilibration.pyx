@@ -2,11 +2,12 @@
 """Ruiz equilibration's scaling vectors, for ``_alm._equilibrated``.
 
 numpy's loop gathers D and E at every stored entry, ten times, in temporary
-arrays: 11 of STCQP1's 120 ms (n = 4097, 62,000 entries), 2-4 ms on the
-mid-sized Maros-Meszaros problems. This is the same arithmetic entry by
-entry: each scaled magnitude is (left scale * |entry|) * right scale, as the
-numpy loop multiplies, a maximum rounds nothing, and each scale is divided
-by the correctly rounded square root, so D and E are the numpy loop's to the
+arrays: with the scaled matrices' products, 7.4 of STCQP1's 80 ms (n = 4097,
+62,000 entries; 3.0 ms with this kernel), 1-3 ms on the mid-sized
+Maros-Meszaros problems. This is the same arithmetic entry by entry: each
+scaled magnitude is (left scale * |entry|) * right scale, as the numpy loop
+multiplies, a maximum rounds nothing, and each scale is divided by the
+correctly rounded square root, so D and E are the numpy loop's to the
 last bit (``tests/test_interior.py`` compares them).
 """
 

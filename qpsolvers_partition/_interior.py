@@ -584,14 +584,16 @@ def _max_step(pairs, fraction: float) -> float:
     step = 1.0
     for v, dv in pairs:
         # min(-v / dv) over the falling entries, as -max(v / dv): the same
-        # numbers (IEEE division is odd in each argument).
+        # numbers (IEEE division is odd in each argument); + 0.0 makes a
+        # zero step +0 whichever zero the maximum's tie between +0 and -0
+        # gave (numpy's and the kernel's break it differently).
         if _steps is not None:
             top = _steps.largest_ratio(v, dv)
             if top != -np.inf:
-                step = min(step, fraction * -top)
+                step = min(step, fraction * -top + 0.0)
             continue
         falling = dv < 0.0
         if falling.any():
             ratio = np.divide(v, dv, out=np.full(v.shape, -np.inf), where=falling)
-            step = min(step, fraction * -float(ratio.max()))
+            step = min(step, fraction * -float(ratio.max()) + 0.0)
     return step

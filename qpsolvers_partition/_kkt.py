@@ -211,7 +211,8 @@ DENSE_AUGMENTED_MAX = 1000
 # A step shrinks the error along an eigenvalue lambda of K by
 # eps / (eps + lambda): near a degenerate vertex K has eigenvalues of 1e-7
 # of its largest, where 1e-8 gains 0.85 a step (CVXQP1_M); 1e-12 converges in
-# a few steps, unless its LU is too inaccurate, and then 1e-8 is the fallback.
+# a few steps, unless its factorisation is too inaccurate, and then 1e-8 is
+# the fallback (not after a drift at 1e-12: ``refined_solve``).
 REFINE_EPS = (1e-12, 1e-8)
 REFINE_STEPS = 50
 # Growth of the normwise residual past its smallest at which refinement stops.
@@ -422,21 +423,30 @@ def refined_solve(H_FF, A_F, top: np.ndarray, bottom: np.ndarray, start: np.ndar
     compiled = not dense and K.shape[0] >= LDL_FIRST_MIN
     analysis: list = []  # the compiled factorisation's order and analysis, once
 
-    def solvers():
-        for e in epsilons if schur else ():
-            yield from _sparse_schur_solvers(H_FF + e, A_F, e)
-        for e in epsilons if compiled else ():
-            yield from _compiled_solvers(K, e * signs, analysis)
-        for e in epsilons:
-            yield from _regularised_solvers(K, e * signs, dense)
-
-    drifted: list = []
-    for solve, rowwise_tol in solvers():
-        best = refine(K, absK, solve, rhs, start, rowwise_tol, drifted)
-        if best is not None:
-            return best[:k], best[k:]
-        if drifted:  # inconsistent: no other factorisation refines to a solution
-            return None
+    # The kinds of factorisation, each at every shift, made only when reached.
+    kinds = (
+        (schur, lambda e: _sparse_schur_solvers(H_FF + e, A_F, e)),
+        (compiled, lambda e: _compiled_solvers(K, e * signs, analysis)),
+        (True, lambda e: _regularised_solvers(K, e * signs, dense)),
+    )
+    # A refinement that drifts at shift e stood still with its solution
+    # running off: the system is most likely inconsistent, and a shift as
+    # large converges no faster (its rate is e / (e + lambda)); a smaller
+    # one may still be tried (a consistent system whose rate at 1e-8 was
+    # near 1: nearly dependent rows, multipliers of 1e6, a review).
+    drifted_at = np.inf
+    for wanted, factorisations in kinds:
+        for e in epsilons if wanted else ():
+            if e >= drifted_at:
+                continue
+            for solve, rowwise_tol in factorisations(e):
+                drifted: list = []
+                best = refine(K, absK, solve, rhs, start, rowwise_tol, drifted)
+                if best is not None:
+                    return best[:k], best[k:]
+                if drifted:  # nor will this shift's other factorisations
+                    drifted_at = e
+                    break
     return None
 
 
@@ -531,9 +541,10 @@ def refine(
     """Iterative refinement of K s = rhs from ``start``; ``solve`` applies a (rough) K^-1.
 
     The best iterate, once it meets ``REFINE_TOL`` normwise and every row
-    its own terms to ``rowwise_tol``; else None, after appending True to
-    ``drifted`` (when given) if the system proved inconsistent
-    (:func:`_drifting`).
+    its own terms to ``rowwise_tol``; else None. When the refinement stops
+    because it drifts (:func:`_drifting`: the mark of an inconsistent
+    system, or of one this inverse cannot solve), True is appended to
+    ``drifted`` when given.
     """
     sol, best, best_error = start.copy(), None, (np.inf, np.inf)
     best_normwise, history, path = np.inf, [], []
@@ -603,7 +614,8 @@ def _drifting(path: list) -> bool:
     if len(path) <= RATE_STEPS:
         return False
     (r_then, s_then), (r_now, s_now) = path[-1 - RATE_STEPS], path[-1]
-    return s_now > 2.0 * s_then and abs(r_now - r_then) <= DRIFT_STILL * r_then
+    # From a zero start any growth doubles: only a solution of some size counts.
+    return s_then > 0.0 and s_now > 2.0 * s_then and abs(r_now - r_then) <= DRIFT_STILL * r_then
 
 
 def _out_of_reach(history: list, steps_left: int) -> bool:

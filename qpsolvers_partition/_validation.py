@@ -38,7 +38,7 @@ NONCONVEX_TOL = 1e-5
 DIAGONAL_SINGULAR_TOL = 1e-24
 
 
-@dataclass
+@dataclass(frozen=True)
 class BoxQP:
     """min 1/2 x'Px + q'x  s.t.  Ax = b, lb <= x <= ub, in canonical form.
 
@@ -89,8 +89,8 @@ class BoxQP:
 
     # The structure below is the problem's, not a partition's: the polish
     # and its residual tests took it afresh per candidate (QBANDM: 3 ms of a
-    # failed candidate's 11). Fields are never changed in place
-    # (``dataclasses.replace`` makes a new problem, with its own).
+    # failed candidate's 11). The fields are frozen (``dataclasses.replace``
+    # makes a new problem, with its own); their arrays are never written.
 
     @cached_property
     def abs_A(self):

@@ -651,6 +651,10 @@ def test_compiled_step_arithmetic_is_numpys_to_the_last_bit(monkeypatch):
         both(ip._bound_steps, s, p, r, dx, rest_l, rest_u, sl, su)
     pairs = ((p.sl, vector()), (p.zu, vector()), (p.zl, np.abs(vector())))
     both(lambda *a: [np.array([ip._max_step(*a)])], pairs, 0.99)
+    # A tie between +0 and -0 at the boundary (numpy's max and the loop break
+    # it differently; the step is +0 either way).
+    tie = ((np.array([0.0, -0.0, 1.0, -0.0]), -np.ones(4)),)
+    assert not np.signbit(both(lambda *a: [np.array([ip._max_step(*a)])], tie, 0.99)[0])
 
     for bp in maros.load(4100, {"QBANDM", "GOULDQP3", "QSCSD1"}):
         compiled = qpsolvers.solve_problem(bp.problem, solver="partition")

@@ -753,10 +753,21 @@ def test_refinement_stops_when_it_drifts_on_an_inconsistent_system():
     assert not _kkt._drifting([(0.9**k, 2.0**k) for k in range(6)])
     assert _kkt._drifting([(1.0, 2.0**k) for k in range(6)])
 
-    calls.clear()
-    consistent: list = []  # the same system with a solution: refined as before
+    # Consistent systems: the same one with a solution, from off it; and one
+    # converging slowly (0.9 a step) from zero while its solution grows
+    # (a review: taken for drift by "the residual did not halve").
+    consistent: list = []
     sol = _kkt.refine(K, abs(K), regularised, np.array([1.0, 0.0]), start, np.inf, consistent)
-    assert sol is not None and sol[0] == 1.0 and not consistent
+    assert sol is not None and sol[0] == 1.0 and sol[1] == 1e3 and not consistent
+    slow = spa.diags([1.0, eps / 9.0], format="csc")
+
+    def slow_inverse(residual):
+        return residual / (slow.diagonal() + eps)
+
+    rhs = np.array([0.01, 1e-13])
+    sol = _kkt.refine(slow, abs(slow), slow_inverse, rhs, np.zeros(2), np.inf, consistent)
+    assert sol is not None and not consistent
+    assert np.abs(slow @ sol - rhs).max() <= 1e-14 * max(1.0, np.abs(sol).max())
 
 
 def test_an_inconsistent_partition_system_costs_one_factorisation(monkeypatch):
@@ -779,7 +790,7 @@ def test_an_inconsistent_partition_system_costs_one_factorisation(monkeypatch):
             yield solver
 
     monkeypatch.setattr(_kkt, "_regularised_solvers", counted)
-    start = np.zeros(k + m + 1)
+    start = np.ones(k + m + 1)  # an iterate's, not zero (the drift needs a size)
     assert _kkt.refined_solve(spa.csc_matrix(H), A, top, bottom, start) is None
     assert len(made) == 1
 
@@ -811,3 +822,41 @@ def test_a_sparse_P_with_an_empty_row_is_not_factored_to_find_it_singular(monkey
     assert factored == [50]
     qp = normalize(P, np.ones(n), A=np.ones((1, n)), b=np.ones(1), lb=np.zeros(n))
     assert qp.singular and spa.issparse(qp.P)
+
+
+def test_a_drift_at_one_shift_leaves_the_smaller_shifts_to_try():
+    # A consistent system whose refinement at the shift 1e-8 stands still
+    # (rows 0 and 1 nearly dependent, multipliers of 1e6: the rate there is
+    # near 1) while the solution runs off: drift, but the factorisations at
+    # 1e-12 that follow solve it (a review's reproducer; refined_solve gave
+    # up after the first drift).
+    from qpsolvers_partition import _kkt
+
+    rng = np.random.default_rng(2)
+    m, k, delta = 500, 520, 1e-6
+    A = spa.lil_matrix(spa.eye(m, k))
+    A[1, 0], A[1, 1] = 1.0, delta
+    A = spa.csc_matrix(A)
+    h = rng.uniform(1.0, 2.0, k)
+    x, y = rng.standard_normal(k), rng.standard_normal(m)
+    y[:2] = np.array([1.0, -1.0]) / delta
+    top, bottom = h * x + A.T @ y, A @ x
+    drifts = []
+    original = _kkt._drifting
+
+    def recorded(path):
+        drifted = original(path)
+        drifts.extend([True] if drifted else [])
+        return drifted
+
+    import unittest.mock
+
+    with unittest.mock.patch.object(_kkt, "_drifting", recorded):
+        solved = _kkt.refined_solve(h, A, top, bottom, np.concatenate([x + 1e-3, np.zeros(m)]))
+    assert drifts and solved is not None
+    # refine's own test: the residual of the whole system against its terms.
+    x_F, y_F = solved
+    residual = np.concatenate([h * x_F + A.T @ y_F - top, A @ x_F - bottom])
+    terms = np.concatenate([np.abs(h * x_F) + abs(A).T @ np.abs(y_F), abs(A) @ np.abs(x_F)])
+    rhs = np.abs(np.concatenate([top, bottom]))
+    assert np.abs(residual).max() <= _kkt.REFINE_TOL * max(1.0, (terms + rhs).max())
