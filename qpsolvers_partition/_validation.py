@@ -38,7 +38,7 @@ NONCONVEX_TOL = 1e-5
 DIAGONAL_SINGULAR_TOL = 1e-24
 
 
-@dataclass(frozen=True)
+@dataclass
 class BoxQP:
     """min 1/2 x'Px + q'x  s.t.  Ax = b, lb <= x <= ub, in canonical form.
 
@@ -89,8 +89,10 @@ class BoxQP:
 
     # The structure below is the problem's, not a partition's: the polish
     # and its residual tests took it afresh per candidate (QBANDM: 3 ms of a
-    # failed candidate's 11). The fields are frozen (``dataclasses.replace``
-    # makes a new problem, with its own); their arrays are never written.
+    # failed candidate's 11). Fields are never reassigned, nor their arrays
+    # written (``dataclasses.replace`` makes a new problem, with its own
+    # structure). Not ``frozen``: a frozen dataclass's __init__ costs 2 us
+    # against 0.4, a few percent of a 50 us muscle solve.
 
     @cached_property
     def abs_A(self):
