@@ -273,3 +273,29 @@ def test_the_solver_object_keeps_the_analysis_of_a_weakly_nonconvex_P():
     assert analysis[3] > 0.0 and solver._curvature[3] == analysis[3]
     assert solver._curvature[1] is analysis[1]  # P analysed once, not copied again
     np.testing.assert_allclose(second.x, first.x, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_small_sparse_A_gives_the_dense_answer(seed, monkeypatch):
+    # Small problems are densified on the weakly convex path (no sparse
+    # objects in its subproblems and polishes): a sparse A gives the dense
+    # A's answer bit for bit, and reaches the subproblems dense.
+    from qpsolvers_partition import _weakly_convex
+
+    problem = box_problem(seed, 12, 3, 1e-7)
+    sparse = qpsolvers.Problem(
+        problem.P, problem.q, A=spa.csc_matrix(problem.A), b=problem.b,
+        lb=problem.lb, ub=problem.ub,
+    )  # fmt: skip
+    seen = []
+    original = _weakly_convex.solve_dual
+
+    def recorded(qp, *args, **kwargs):
+        seen.append(spa.issparse(qp.A))
+        return original(qp, *args, **kwargs)
+
+    monkeypatch.setattr(_weakly_convex, "solve_dual", recorded)
+    a, b = solve(problem), solve(sparse)
+    assert a.found and b.found and "weakly_convex" in b.extras["safeguards"]
+    assert seen and not any(seen)
+    assert np.array_equal(a.x, b.x)
