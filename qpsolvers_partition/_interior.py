@@ -52,6 +52,7 @@ from ._kkt import cholesky, cholesky_solve, clip_to_box
 from ._polish import _free_slacks, candidate_partitions, refine_on_partition, solve_on_partition
 from ._proximal import _farkas, recession_direction
 from ._residuals import partition_residual
+from ._validation import DENSE_MAX, densified
 
 try:
     from . import _interior_steps as _steps
@@ -59,8 +60,6 @@ except ImportError:  # not built: numpy
     _steps = None
 
 MAX_ITER = 100
-# Largest n + m solved with dense arrays throughout (sparse inputs densified).
-DENSE_MAX = 300
 # Iterations without halving the largest relative residual (primal, dual,
 # bounds or mu) after which the method gives up: an infeasible or unbounded
 # problem, or the rounding floor of the Newton systems.
@@ -137,7 +136,7 @@ def solve_interior(qp, settings: Settings) -> Result | None:
     if qp.n + qp.m <= DENSE_MAX:
         # Small: dense arrays throughout, for the polish too (no sparse
         # objects, whose overhead is milliseconds: HS51, n = 5, 3.9 -> 1.2 ms).
-        original = _dense(qp)
+        original = densified(qp)
         P = np.diag(qp.diag) if qp.diag is not None else original.P
         P, A, D, E = dense_equilibrated(P, original.A)
         dense_A = True
@@ -284,13 +283,6 @@ def _ray_near(qp, x: np.ndarray) -> np.ndarray | None:
         if ray is not None:
             return ray
     return None
-
-
-def _dense(qp):
-    """The problem with P (unless diagonal) and A as dense arrays."""
-    P = qp.P.toarray() if spa.issparse(qp.P) else qp.P
-    A = qp.A.toarray() if spa.issparse(qp.A) else qp.A
-    return dataclasses.replace(qp, P=P, A=A)
 
 
 def _polished(qp, x: np.ndarray, y: np.ndarray, part: Partition, tol: float, s, system, reg):

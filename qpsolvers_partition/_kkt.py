@@ -226,9 +226,9 @@ REFINE_TOL = 1e-14
 # ill-conditioned systems (once measured: CVXQP1_M through the augmented
 # Lagrangian, K of order 1500, an absolute duality gap of 1.2e-9 after the
 # L D L' and below 1e-9 after the LU; the L D L' has come first at every
-# order since session 24, and test_alm's CVXQP1_M passes through it). From LDL_FIRST_MIN rows
-# the compiled L D L' comes before both, and the Newton system's first
-# factorisation is its own (``_alm_system``).
+# order since session 24, and test_alm's CVXQP1_M passes through it). From
+# LDL_FIRST_MIN rows the compiled L D L' comes before both, and the Newton
+# system's first factorisation is its own (``_alm_system``).
 LDL_FIRST_MIN = 4000
 # Up to this order a dense (H_FF, A_F) system is refined with LAPACK's LU.
 DENSE_REFINE_MAX = 300

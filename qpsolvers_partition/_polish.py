@@ -207,12 +207,12 @@ def _free_slacks(qp: BoxQP, free: np.ndarray) -> tuple | None:
     inequalities: a KKT matrix of order 1000 + active rows instead of
     3000 + 2000).
     """
-    # Stored zeros are not entries (a = 0 would divide).
-    candidate = free & qp.flat & (qp.column_counts == 1)
+    lone_rows, lone_values = qp.lone_entries
+    candidate = free & qp.flat & (lone_rows >= 0)
     if not candidate.any():
         return None
     cols = np.flatnonzero(candidate)
-    rows, entries = (v[cols] for v in qp.lone_entries)
+    rows, entries = lone_rows[cols], lone_values[cols]
     # One per row: a row with two free slacks is left as it is.
     alone = np.bincount(rows, minlength=qp.m)[rows] == 1
     if not alone.any():

@@ -7,7 +7,7 @@ naming the argument instead of a numpy traceback from inside the iteration.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -100,15 +100,14 @@ class BoxQP:
         return abs(self.A) if spa.issparse(self.A) else np.abs(self.A)
 
     @cached_property
-    def column_counts(self) -> np.ndarray:
-        """Entries per column of A (stored zeros are not entries)."""
-        return np.asarray((self.A != 0.0).sum(axis=0)).ravel()
-
-    @cached_property
     def lone_entries(self) -> tuple[np.ndarray, np.ndarray]:
-        """(row, entry) of each column of A with one entry; -1 and 0 for the others."""
+        """(row, entry) of each column of A with one entry; -1 and 0 for the others.
+
+        Stored zeros are not entries (an entry of 0 would divide).
+        """
         rows, entries = np.full(self.n, -1), np.zeros(self.n)
-        cols = np.flatnonzero(self.column_counts == 1)
+        counts = np.asarray((self.A != 0.0).sum(axis=0)).ravel()
+        cols = np.flatnonzero(counts == 1)
         if cols.size and spa.issparse(self.A):
             A_c = spa.csc_matrix(self.A[:, cols])
             A_c.eliminate_zeros()
@@ -126,6 +125,19 @@ class BoxQP:
         flat = np.ones(self.n, dtype=bool)
         flat[curved_variables(self.P)] = False
         return flat
+
+
+# Largest n + m solved with dense arrays throughout (sparse inputs densified):
+# below it sparse objects cost milliseconds where the arithmetic costs
+# microseconds (HS51, n = 5: 3.9 -> 1.2 ms; VALUES, n = 202: 17 -> 10 ms).
+DENSE_MAX = 300
+
+
+def densified(qp: BoxQP) -> BoxQP:
+    """The problem with P (unless diagonal) and A as dense arrays."""
+    P = qp.P.toarray() if spa.issparse(qp.P) else qp.P
+    A = qp.A.toarray() if spa.issparse(qp.A) else qp.A
+    return replace(qp, P=P, A=A)
 
 
 def curved_variables(P) -> np.ndarray:

@@ -42,8 +42,6 @@ bound stops, ``dual_infeasible``.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as spa
@@ -54,10 +52,7 @@ from ._box import Partition
 from ._polish import NEAR_BOUND, polish
 from ._proximal import feasible_ray, recession_direction, shifted
 from ._residuals import partition_residual
-from ._validation import NONCONVEX_TOL, SINGULAR_TOL, BoxQP
-
-# Largest n + m densified (A is sparse only when the caller gave it so).
-DENSE_MAX = 300
+from ._validation import DENSE_MAX, NONCONVEX_TOL, SINGULAR_TOL, BoxQP, densified
 
 # tau starts at PROX_START of the largest eigenvalue and falls tenfold per
 # outer iteration to PROX_SHIFT nu, so that the subproblems' curvature stays
@@ -84,10 +79,10 @@ def solve_weakly_convex(
         The result, in the shape :func:`solve_dual` returns, and extras:
         ``proximal_iterations`` and, when found, ``convexification`` (eps).
     """
-    if spa.issparse(qp.A) and qp.n + qp.m <= DENSE_MAX:
+    if qp.n + qp.m <= DENSE_MAX:
         # P is dense here; a small sparse A too, so that the subproblems and
-        # polishes make no sparse objects (VALUES, n = 202: 17 -> 10 ms).
-        qp = dataclasses.replace(qp, A=qp.A.toarray())
+        # polishes make no sparse objects.
+        qp = densified(qp)
     P = qp.P
     top = float(np.abs(np.linalg.eigvalsh(P)).max(initial=0.0))
     floor = PROX_SHIFT * qp.nonconvexity
