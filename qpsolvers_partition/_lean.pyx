@@ -60,6 +60,27 @@ cdef enum:
 # m = 128 the blocked one wins).
 cdef enum:
     UNBLOCKED_MAX = 112
+# Refinement steps of :func:`_refined_on_piece` (rate cond(S) eps a step).
+cdef enum:
+    PIECE_REFINEMENTS = 3
+
+# A's density (nonzeros over m n) up to which the loop works on its
+# compressed columns instead of BLAS on the dense array: MyoSuite's full body
+# at capacity (71 x 416, 7.5 % nonzero) spent 45 % of its time in dense
+# products and rank updates.
+SPARSE_DENSITY = 0.3
+
+
+cdef struct Columns:
+    # The row-scaled A: column-major dense (``dense`` not NULL), or its
+    # compressed columns (rows ascending within a column).
+    int m
+    int n
+    const double* dense
+    const int* start
+    const int* index
+    const double* value
+
 
 cdef inline double _smaller(double a, double b) noexcept nogil:
     return a if a < b else b
@@ -148,7 +169,7 @@ def extremes(const double[::1] v):
     return low, high
 
 
-cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsigned char[::1] to,
+cdef double _update_schur(const Columns* A, const double[::1] inv_p, unsigned char[::1] to,
                           unsigned char[::1] since, double[:, ::1] S,
                           double[::1] buf) noexcept nogil:
     """S += sum of +-inv_p_j a_j a_j' over the j whose free state differs.
@@ -158,23 +179,37 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
     mass of the downdates, the sum of inv_p_j |a_j|^2 over the removed j:
     the scale of the cancellation they cause in S.
 
-    The columns sqrt(inv_p_j) a_j are gathered, added ones and removed ones
+    Dense columns sqrt(inv_p_j) a_j are gathered, added ones and removed ones
     apart, ``CHUNK`` at a time into ``buf`` (2 CHUNK m) for BLAS's symmetric
     rank-k update: measured at m = 30, twice as fast as a loop of rank-one
-    updates, and the same speed as a rebuild by matrix product.
+    updates, and the same speed as a rebuild by matrix product. Compressed
+    columns update the lower triangle entry by entry (nnz_j^2 / 2 each).
     """
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef Py_ssize_t m = A.m, n = A.n, i, j, k, l
     cdef int k_add = 0, k_drop = 0
-    cdef double mass = 0.0, root
+    cdef double mass = 0.0, root, sign, a
     cdef double* add = &buf[0]
     cdef double* drop = &buf[CHUNK * m]
     cdef const double* column
+    if A.dense == NULL:
+        for j in range(n):
+            if to[j] == since[j]:
+                continue
+            root = sqrt(inv_p[j])
+            sign = 1.0 if to[j] else -1.0
+            for k in range(A.start[j], A.start[j + 1]):
+                a = root * A.value[k]
+                if not to[j]:
+                    mass += a * a
+                for l in range(A.start[j], k + 1):
+                    S[A.index[k], A.index[l]] += sign * (a * (root * A.value[l]))
+        return mass
     for j in range(n):
         if to[j] == since[j]:
             continue
         root = sqrt(inv_p[j])
+        column = A.dense + j * m
         if to[j]:
-            column = &As[0, j]
             for i in range(m):
                 add[k_add * m + i] = root * column[i]
             k_add += 1
@@ -182,7 +217,6 @@ cdef double _update_schur(const double[::1, :] As, const double[::1] inv_p, unsi
                 _symmetric_update(S, add, k_add, 1.0)
                 k_add = 0
         else:
-            column = &As[0, j]
             for i in range(m):
                 drop[k_drop * m + i] = root * column[i]
                 mass += drop[k_drop * m + i] * drop[k_drop * m + i]
@@ -218,39 +252,69 @@ cdef int _block_columns(int m) noexcept nogil:
     return width if width > 0 else 1
 
 
-cdef void _times(const double[::1, :] A, const double[::1] x, double beta,
+cdef void _times(const Columns* A, const double[::1] x, double beta,
                  double[::1] out) noexcept nogil:
-    """out = A x + beta out, by BLAS (3x a plain loop at muscle sizes, measured).
+    """out = A x + beta out: BLAS on dense columns (3x a plain loop at muscle
+    sizes, measured), a scatter of the compressed ones.
 
-    In blocks of columns small enough that OpenBLAS runs them on the calling
-    thread (see ``SERIAL_ENTRIES``).
+    Dense columns in blocks small enough that OpenBLAS runs them on the
+    calling thread (see ``SERIAL_ENTRIES``).
     """
-    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1, j = 0, width
+    cdef int m = A.m, n = A.n, one = 1, j = 0, width
     cdef int block = _block_columns(m)
-    cdef double alpha = 1.0, scale = beta
-    cdef Py_ssize_t i
-    if n == 0:
+    cdef double alpha = 1.0, scale = beta, xj
+    cdef Py_ssize_t i, k
+    if n == 0 or A.dense == NULL:
         for i in range(m):
             out[i] = beta * out[i]
+    if A.dense == NULL:
+        for j in range(n):
+            xj = x[j]
+            if xj != 0.0:
+                for k in range(A.start[j], A.start[j + 1]):
+                    out[A.index[k]] += A.value[k] * xj
         return
     while j < n:
         width = block if n - j > block else n - j
-        dgemv(b"N", &m, &width, &alpha, <double*>&A[0, j], &m, <double*>&x[j], &one,
-              &scale, &out[0], &one)
+        dgemv(b"N", &m, &width, &alpha, <double*>A.dense + <Py_ssize_t>j * m, &m,
+              <double*>&x[j], &one, &scale, &out[0], &one)
         scale = 1.0
         j += width
 
 
-cdef void _times_transpose(const double[::1, :] A, const double[::1] y, double[::1] out) noexcept nogil:
-    """out += A'y, by BLAS, in blocks of columns as :func:`_times`."""
-    cdef int m = <int>A.shape[0], n = <int>A.shape[1], one = 1, j = 0, width
+cdef void _times_transpose(const Columns* A, const double[::1] y, double[::1] out) noexcept nogil:
+    """out += A'y: BLAS in blocks of columns as :func:`_times`, or column by column."""
+    cdef int m = A.m, n = A.n, one = 1, j = 0, width
     cdef int block = _block_columns(m)
-    cdef double alpha = 1.0
+    cdef double alpha = 1.0, total
+    cdef Py_ssize_t k
+    if A.dense == NULL:
+        for j in range(n):
+            total = 0.0
+            for k in range(A.start[j], A.start[j + 1]):
+                total += A.value[k] * y[A.index[k]]
+            out[j] += total
+        return
     while j < n:
         width = block if n - j > block else n - j
-        dgemv(b"T", &m, &width, &alpha, <double*>&A[0, j], &m, <double*>&y[0], &one,
-              &alpha, &out[j], &one)
+        dgemv(b"T", &m, &width, &alpha, <double*>A.dense + <Py_ssize_t>j * m, &m,
+              <double*>&y[0], &one, &alpha, &out[j], &one)
         j += width
+
+
+cdef double _abs_column_dot(const Columns* A, Py_ssize_t j, const double[::1] v) noexcept nogil:
+    """sum_i |A_ij| |v_i|."""
+    cdef Py_ssize_t i
+    cdef double total = 0.0
+    cdef const double* column
+    if A.dense == NULL:
+        for i in range(A.start[j], A.start[j + 1]):
+            total += fabs(A.value[i]) * fabs(v[A.index[i]])
+        return total
+    column = A.dense + j * A.m
+    for i in range(A.m):
+        total += fabs(column[i]) * fabs(v[i])
+    return total
 
 
 cdef int _cholesky(double[:, ::1] L) noexcept nogil:
@@ -346,14 +410,15 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
 
     The same scaling as ``_active_set.DualProblem`` (1 / max_j |A_ij|, rows
     of zeros left alone), so that the globalised iteration can continue from
-    the loop's y. Returns ``(As, rows)``: the scaled A, column-major (the
-    Schur updates gather its columns), and the (4, m) rows of the scales,
-    sum_j |As_ij|, the scaled b and its |b|.
+    the loop's y. Returns ``(As, start, index, value, rows)``: the scaled A,
+    column-major (the Schur updates gather its columns), or, when at most
+    ``SPARSE_DENSITY`` of its entries are nonzero, an (m, 0) array and its
+    compressed columns ``start``, ``index`` and ``value`` (else those are
+    empty); and the (4, m) rows of the scales, sum_j |As_ij|, the scaled b
+    and its |b|.
     """
-    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j
-    As_arr = np.empty((m, n), order="F")
+    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j, k = 0, nnz = 0
     vec = np.zeros((4, m))
-    cdef double[::1, :] As = As_arr
     cdef double[:, ::1] v = vec
     cdef double* scale = &v[0, 0]
     cdef double* total = &v[1, 0]
@@ -365,30 +430,76 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
             scale[i] = 1.0 / top if top > 0.0 else 1.0
             v[2, i] = b_in[i] * scale[i]
             v[3, i] = fabs(v[2, i])
-        for j in range(n):
-            column = &As[0, j]
-            for i in range(m):
-                a = A[i, j] * scale[i]
-                column[i] = a
-                total[i] += fabs(a)
-    return As_arr, vec
+            for j in range(n):
+                nnz += A[i, j] != 0.0
+    if nnz > SPARSE_DENSITY * m * n:
+        As_arr = np.empty((m, n), order="F")
+        start_arr = index_arr = np.zeros(0, dtype=np.intc)
+        value_arr = np.zeros(0)
+    else:
+        As_arr = np.empty((m, 0), order="F")
+        start_arr = np.empty(n + 1, dtype=np.intc)
+        index_arr = np.empty(max(nnz, 1), dtype=np.intc)
+        value_arr = np.empty(max(nnz, 1))
+    cdef double[::1, :] As = As_arr
+    cdef int[::1] start = start_arr, index = index_arr
+    cdef double[::1] value = value_arr
+    with nogil:
+        if As.shape[1] == n:
+            for j in range(n):
+                column = &As[0, j]
+                for i in range(m):
+                    a = A[i, j] * scale[i]
+                    column[i] = a
+                    total[i] += fabs(a)
+        else:
+            for j in range(n):
+                start[j] = <int>k
+                for i in range(m):
+                    if A[i, j] != 0.0:
+                        a = A[i, j] * scale[i]
+                        index[k] = <int>i
+                        value[k] = a
+                        total[i] += fabs(a)
+                        k += 1
+            start[n] = <int>k
+    return As_arr, start_arr, index_arr, value_arr, vec
 
 
-cdef double _evaluate(const double[::1, :] As, const double[::1] q,
+cdef Columns _columns(const double[::1, :] As, const int[::1] start, const int[::1] index,
+                      const double[::1] value, int m, int n) noexcept nogil:
+    """The matrix :func:`prepare` made, dense or compressed."""
+    cdef Columns A
+    A.m = m
+    A.n = n
+    A.dense = NULL
+    A.start = NULL
+    A.index = NULL
+    A.value = NULL
+    if start.shape[0] == n + 1:
+        A.start = &start[0]
+        A.index = &index[0]
+        A.value = &value[0]
+    elif m > 0 and n > 0:
+        A.dense = &As[0, 0]
+    return A
+
+
+cdef double _evaluate(const Columns* A, const double[::1] q,
                       const double[::1] p, const double[::1] inv_p, const double[::1] lb,
                       const double[::1] ub, const double[::1] b, const double[::1] y,
                       const double[::1] step, double t, double[::1] y_new, double[::1] c,
                       double[::1] u, double[::1] x, double[::1] g, double* xmax) noexcept nogil:
     """x(y + t step) and g = A x - b there; returns the dual value d(y + t step)."""
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i
+    cdef Py_ssize_t m = A.m, n = A.n, i
     for i in range(m):
         y_new[i] = y[i] + t * step[i]
     memcpy(&c[0], &q[0], n * sizeof(double))
-    _times_transpose(As, y_new, c)
-    return _point(As, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
+    _times_transpose(A, y_new, c)
+    return _point(A, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
 
 
-cdef double _evaluate_on_line(const double[::1, :] As, const double[::1] c0,
+cdef double _evaluate_on_line(const Columns* A, const double[::1] c0,
                               const double[::1] w, const double[::1] p,
                               const double[::1] inv_p, const double[::1] lb,
                               const double[::1] ub, const double[::1] b, const double[::1] y,
@@ -401,20 +512,20 @@ cdef double _evaluate_on_line(const double[::1, :] As, const double[::1] c0,
     convex combination (1 - t) c0 + t c1 of two points' c: its rounding does
     not grow from step to step. g comes from A itself, as in _evaluate.
     """
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef Py_ssize_t m = A.m, n = A.n, i, j
     for i in range(m):
         y_new[i] = y[i] + t * step[i]
     for j in range(n):
         c[j] = c0[j] + t * w[j]
-    return _point(As, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
+    return _point(A, p, inv_p, lb, ub, b, y_new, c, u, x, g, xmax)
 
 
-cdef double _point(const double[::1, :] As, const double[::1] p, const double[::1] inv_p,
+cdef double _point(const Columns* A, const double[::1] p, const double[::1] inv_p,
                    const double[::1] lb, const double[::1] ub, const double[::1] b,
                    const double[::1] y_new, const double[::1] c, double[::1] u, double[::1] x,
                    double[::1] g, double* xmax) noexcept nogil:
     """x = clip(-c / p), g = A x - b and the dual value at y_new, whose c = q + A'y_new."""
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
+    cdef Py_ssize_t m = A.m, n = A.n, i, j
     cdef double value = 0.0
     xmax[0] = 0.0
     for j in range(n):
@@ -428,7 +539,7 @@ cdef double _point(const double[::1, :] As, const double[::1] p, const double[::
             xmax[0] = fabs(x[j])
         value += (0.5 * p[j] * x[j] + c[j]) * x[j]
     memcpy(&g[0], &b[0], m * sizeof(double))
-    _times(As, x, -1.0, g)
+    _times(A, x, -1.0, g)
     for i in range(m):
         value -= y_new[i] * b[i]
     return value
@@ -656,13 +767,13 @@ cdef double _penalty_slope(const double[::1] step, const double[::1] y_new,
     return mu * s
 
 
-cdef bint _converged(const double[::1, :] As, const double[::1] x, const double[::1] g,
+cdef bint _converged(const Columns* A, const double[::1] x, const double[::1] g,
                      double xmax, double tol, const double[::1] row_sum,
                      const double[::1] abs_b, const double[::1] floor, double[::1] abs_ax,
                      double* residual) noexcept nogil:
     """|g_i| <= tol (|A_i| |x| + |b_i|) + floor_i on every row (cheap bound first)."""
-    cdef Py_ssize_t m = As.shape[0], i, j
-    cdef double bound
+    cdef Py_ssize_t m = A.m, i, j, k
+    cdef double bound, xj
     cdef const double* column
     for i in range(m):
         if not fabs(g[i]) <= tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]:
@@ -670,10 +781,15 @@ cdef bint _converged(const double[::1, :] As, const double[::1] x, const double[
     residual[0] = 0.0
     for i in range(m):
         abs_ax[i] = 0.0
-    for j in range(As.shape[1]):
-        column = &As[0, j]
-        for i in range(m):
-            abs_ax[i] += fabs(column[i]) * fabs(x[j])
+    for j in range(A.n):
+        xj = fabs(x[j])
+        if A.dense == NULL:
+            for k in range(A.start[j], A.start[j + 1]):
+                abs_ax[A.index[k]] += fabs(A.value[k]) * xj
+        else:
+            column = A.dense + j * m
+            for i in range(m):
+                abs_ax[i] += fabs(column[i]) * xj
     for i in range(m):
         bound = tol * (abs_ax[i] + abs_b[i]) + floor[i]
         if not fabs(g[i]) <= bound:
@@ -683,19 +799,18 @@ cdef bint _converged(const double[::1, :] As, const double[::1] x, const double[
     return True
 
 
-cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
+cdef double _certificate_margin(const Columns* A, const double[::1] lb,
                                const double[::1] ub, const double[::1] b,
                                const double[::1] w, double[::1] v) noexcept nogil:
     """``_active_set.DualProblem.certificate_margin``: > 0 proves infeasibility."""
-    cdef Py_ssize_t m = As.shape[0], n = As.shape[1], i, j
-    cdef double vj, size, term, gap = 0.0, scale = 0.0
-    cdef const double* column
+    cdef Py_ssize_t m = A.m, n = A.n, i, j
+    cdef double vj, term, gap = 0.0, scale = 0.0
     cdef double w_sum = 0.0
     for i in range(m):
         w_sum += fabs(w[i])
     for j in range(n):
         v[j] = 0.0
-    _times_transpose(As, w, v)
+    _times_transpose(A, w, v)
     for j in range(n):
         vj = v[j]
         if vj == 0.0:
@@ -703,13 +818,8 @@ cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
         # Entries of A'w at rounding level are zeros (w in a left null space).
         # Rows have max-norm 1 (or 0), so sum_i |A_ij| |w_i| <= |w|_1: most
         # entries pass without that sum.
-        if fabs(vj) <= 1e-13 * w_sum:
-            size = 0.0
-            column = &As[0, j]
-            for i in range(m):
-                size += fabs(column[i]) * fabs(w[i])
-            if fabs(vj) <= 1e-13 * size:
-                continue
+        if fabs(vj) <= 1e-13 * w_sum and fabs(vj) <= 1e-13 * _abs_column_dot(A, j, w):
+            continue
         term = vj * (lb[j] if vj > 0.0 else ub[j])
         if not fabs(term) < INFINITY:
             return -INFINITY
@@ -719,6 +829,74 @@ cdef double _certificate_margin(const double[::1, :] As, const double[::1] lb,
         gap -= w[i] * b[i]
         scale += fabs(w[i]) * fabs(b[i])
     return gap / scale if scale > 0.0 else 0.0
+
+
+cdef bint _refined_on_piece(const Columns* A, const double[::1] q, const double[::1] p,
+                            const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
+                            const double[::1] b, const unsigned char[::1] free,
+                            double[:, ::1] L, double[::1] y, double[::1] c, double[::1] x,
+                            double[::1] g, double[::1] r, double[::1] w, double[::1] rhs,
+                            double[::1] dy, double tol, const double[::1] row_sum,
+                            const double[::1] abs_b, const double[::1] floor,
+                            double[::1] abs_ax, double* residual) noexcept nogil:
+    """Iterative refinement of the KKT system of one piece, x_F apart from y; True if solved.
+
+    A unit Newton step that keeps its free set lands on the piece's
+    maximiser, up to rounding: x_F = -(q_F + A_F'y) / p_F loses the digits
+    that q + A'y cancels (|y| 3e3 against |x| <= 1 at capacity), and its row
+    residual then stays above the tolerance. Here x_F is an unknown of its
+    own, as in the augmented system: with r = P_F x_F + q_F + A_F'y and
+    g = A x - b, S dy = g - A_F P_F^-1 r and dx_F = -P_F^-1 (r + A_F'dy),
+    with S's factor L of this free set (``_polish`` in numpy, whose
+    handoff cost 0.6 ms of a 2 ms solve). Solved: the rows meet the
+    tolerance (:func:`_converged`), the free x_F stay in the box to rounding
+    (then clipped), the free rows are stationary and the fixed multipliers
+    keep their signs, to ``_active_set._polish``'s tolerances. On return y,
+    c = q + A'y, x, g and ``abs_ax`` describe the refined point.
+    """
+    cdef Py_ssize_t m = A.m, n = A.n, i, j
+    cdef int it
+    cdef double xmax, grad, slack, scale, worst
+    for it in range(PIECE_REFINEMENTS):
+        for j in range(n):
+            r[j] = (p[j] * x[j] + c[j]) * inv_p[j] if free[j] else 0.0
+        memcpy(&rhs[0], &g[0], m * sizeof(double))
+        _times(A, r, -1.0, rhs)
+        _solve(L, rhs, dy)
+        for j in range(n):
+            w[j] = 0.0
+        _times_transpose(A, dy, w)
+        for i in range(m):
+            y[i] -= dy[i]
+        xmax = 0.0
+        for j in range(n):
+            if free[j]:
+                x[j] -= r[j] - inv_p[j] * w[j]
+                slack = 1e-12 * (1.0 + fabs(x[j]))
+                if x[j] < lb[j] - slack or x[j] > ub[j] + slack:
+                    return False
+                x[j] = _larger(lb[j], _smaller(x[j], ub[j]))
+            xmax = _larger(xmax, fabs(x[j]))
+        memcpy(&c[0], &q[0], n * sizeof(double))
+        _times_transpose(A, y, c)
+        memcpy(&g[0], &b[0], m * sizeof(double))
+        _times(A, x, -1.0, g)
+        if not _converged(A, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, residual):
+            continue
+        scale = 1.0
+        worst = 0.0
+        for j in range(n):
+            grad = p[j] * x[j] + c[j]
+            scale = _larger(scale, _larger(fabs(p[j] * x[j]), _larger(fabs(q[j]), fabs(c[j] - q[j]))))
+            if free[j]:
+                worst = _larger(worst, fabs(grad))
+            elif lb[j] != ub[j]:
+                # Fixed at lb needs grad >= 0, at ub grad <= 0.
+                if (x[j] == lb[j] and grad < 0.0) or (x[j] == ub[j] and grad > 0.0):
+                    if fabs(grad) > 1e-9 * (fabs(c[j]) + 1.0):
+                        return False
+        return worst <= 1e-9 * scale
+    return False
 
 
 cdef double _dot(const double[::1] a, const double[::1] b) noexcept nogil:
@@ -752,6 +930,9 @@ cdef double _penalty(const double[::1] y, const double[::1] anchor, double mu) n
 
 def newton_loop(
     const double[::1, :] As,
+    const int[::1] col_start,
+    const int[::1] col_index,
+    const double[::1] col_value,
     const double[:, ::1] rows,
     double eps_abs,
     const double[::1] q,
@@ -796,10 +977,11 @@ def newton_loop(
     without increase, a Newton step on one piece that leaves a residual
     (rounding) or ``max_steps`` stop the loop.
 
-    ``rows`` are those of :func:`prepare`; ``eps_abs`` is the absolute
-    tolerance of the caller's rows. Past ``deadline`` (a ``time.perf_counter``
-    value; infinite: none), checked after each step's convergence test, the
-    loop stops. A must have rows (m > 0: LAPACK's
+    ``As``, ``col_start``, ``col_index``, ``col_value`` and ``rows`` are
+    what :func:`prepare` returns; ``eps_abs`` is the absolute tolerance of the
+    caller's rows. Past ``deadline`` (a ``time.perf_counter`` value;
+    infinite: none), checked after each step's convergence test, the loop
+    stops. A must have rows (m > 0: LAPACK's
     leading dimensions are m); ``_newton.compiled`` sees to it.
 
     Returns ``(converged, steps, y, x, lower, upper, g, abs_Ax, ATy, residual,
@@ -813,7 +995,9 @@ def newton_loop(
     ``retries``: how many proximal steps were retried. ``steps`` counts the
     loop's passes up to the last accepted step, retries included.
     """
-    cdef int m = <int>As.shape[0], n = <int>As.shape[1]
+    cdef int m = <int>rows.shape[1], n = <int>q.shape[0]
+    cdef Columns columns = _columns(As, col_start, col_index, col_value, m, n)
+    cdef const Columns* A = &columns
     cdef int j, i, k, e, updates = 0, changed, first = 1, steps = 0, n_free = 0
     cdef double xmax, s0, s1, value = 0.0, new_value, change, residual = 0.0
     cdef double obj = 0.0, new_obj, mu = 0.0, big_g, big_a, big_y, last_g = 0.0, last_y = 0.0
@@ -826,6 +1010,9 @@ def newton_loop(
     cdef bint extended = False, bracketed
     cdef double va
     cdef bint late = False
+    # Whether the loop converged by :func:`_refined_on_piece`: the partition
+    # is then the piece's (x_F is no longer clip(-c / p)).
+    cdef bint on_piece = False
     # The smallest proximal weight of the current proximal episode, which a
     # handoff passes on: a retry's larger weight (below) is the kernel's
     # safeguard, in force until solved subproblems bring it down again.
@@ -881,9 +1068,9 @@ def newton_loop(
                 x[j] = -q[j] * inv_p[j]
                 free[j] = 1
                 n_free += 1
-        _update_schur(As, inv_p, free, none, S, buf)
+        _update_schur(A, inv_p, free, none, S, buf)
         memcpy(&g[0], &b[0], m * sizeof(double))
-        _times(As, x, -1.0, g)
+        _times(A, x, -1.0, g)
         for i in range(m):
             asc[i] = g[i]
         k = 1
@@ -898,9 +1085,9 @@ def newton_loop(
             s0 = _dot(step, asc)
             unit = True
             memcpy(&c0[0], &c[0], n * sizeof(double))
-            new_value = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, 1.0, y_new, c, u, x,
+            new_value = _evaluate(A, q, p, inv_p, lb, ub, b, y, step, 1.0, y_new, c, u, x,
                                   g, &xmax)
-            if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
+            if _converged(A, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
                 converged = True
                 break
             if deadline < INFINITY:
@@ -921,7 +1108,7 @@ def newton_loop(
                 # takes (full-body problems at capacity handed off here, and
                 # each step in numpy cost 1 ms against 80 us here).
                 ok = False
-                if prox or not (_certificate_margin(As, lb, ub, b, step, scratch)
+                if prox or not (_certificate_margin(A, lb, ub, b, step, scratch)
                                 > certificate_margin):
                     unit = False
                     db = _line_from_trial(c0, c, step, b, w)
@@ -1005,13 +1192,13 @@ def newton_loop(
                 # with a product with A, c on the line (two products with A'
                 # fewer a step) or, for an extended step, from A' itself.
                 if t <= 1.0:
-                    new_obj = _evaluate_on_line(As, c0, w, p, inv_p, lb, ub, b, y, step, t,
+                    new_obj = _evaluate_on_line(A, c0, w, p, inv_p, lb, ub, b, y, step, t,
                                                 y_new, c, u, x, g, &xmax)
                 else:  # an extended step: c0 + t w would scale w's rounding by t
-                    new_obj = _evaluate(As, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u, x,
+                    new_obj = _evaluate(A, q, p, inv_p, lb, ub, b, y, step, t, y_new, c, u, x,
                                         g, &xmax)
                 new_obj -= _penalty(y_new, anchor, mu)
-                if _converged(As, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
+                if _converged(A, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, &residual):
                     converged = True
                     break
             if (not ok and prox and s1 < 0.0 and s0 > 1e3 * eps * fabs(obj)
@@ -1053,7 +1240,13 @@ def newton_loop(
             steps = k
             if changed == 0 and unit and not prox:
                 # Newton's full step is exact on one quadratic piece: what is
-                # left is rounding, the globalised iteration's business.
+                # left is rounding, which a refinement with x_F apart from y
+                # removes; else it is the globalised iteration's business.
+                if _refined_on_piece(A, q, p, inv_p, lb, ub, b, free, L, y_new, c, x, g,
+                                     scratch, w, asc, step, tol, row_sum, abs_b, floor,
+                                     abs_ax, &residual):
+                    converged = on_piece = True
+                    break
                 stop = 3
                 break
             # The residual measure of _active_set: |g_i| over the cheap row
@@ -1064,8 +1257,8 @@ def newton_loop(
                 big_g = _larger(big_g, fabs(g[i]) / (tol * (row_sum[i] * xmax + abs_b[i]) + floor[i]))
                 big_y = _larger(big_y, fabs(y[i]))
             if k > 1 and big_g >= 0.5 * last_g and big_y > 2.0 * last_y and (
-                _certificate_margin(As, lb, ub, b, y, scratch) > certificate_margin
-                or _certificate_margin(As, lb, ub, b, g, scratch) > certificate_margin
+                _certificate_margin(A, lb, ub, b, y, scratch) > certificate_margin
+                or _certificate_margin(A, lb, ub, b, g, scratch) > certificate_margin
             ):
                 # y grows while the residual does not contract, and y or g
                 # proves infeasibility: the globalised iteration returns it.
@@ -1094,14 +1287,14 @@ def newton_loop(
                 # ``rebuild_every`` updates bounds the rest of the drift.
                 rebuild = not (changed <= n_free and updates < rebuild_every)
                 if not rebuild:
-                    mass += _update_schur(As, inv_p, new_free, free, S, buf)
+                    mass += _update_schur(A, inv_p, new_free, free, S, buf)
                     updates += 1
                     rebuild = mass > drift_ratio * _top(S)
                 if rebuild:
                     for i in range(m):
                         for j in range(m):
                             S[i, j] = 0.0
-                    _update_schur(As, inv_p, new_free, none, S, buf)
+                    _update_schur(A, inv_p, new_free, none, S, buf)
                     updates = 0
                     mass = 0.0
                 memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
@@ -1133,8 +1326,12 @@ def newton_loop(
             # (lb = ub) lower, in the flags the loop no longer needs.
             for j in range(n):
                 c[j] -= q[j]
-                new_free[j] = (u[j] < lb[j]) | (lb[j] == ub[j])
-                none[j] = (u[j] > ub[j]) & (new_free[j] == 0)
+                if on_piece:
+                    new_free[j] = (free[j] == 0) & (x[j] == lb[j])
+                    none[j] = (free[j] == 0) & (new_free[j] == 0)
+                else:
+                    new_free[j] = (u[j] < lb[j]) | (lb[j] == ub[j])
+                    none[j] = (u[j] > ub[j]) & (new_free[j] == 0)
     o = 5 * n
     # Views of the work arrays: they are not reused after this call.
     return (converged, steps, work_arr[o:o + m], work_arr[0:n],

@@ -107,6 +107,8 @@ class Converged:
     steps: int
     row_scale: np.ndarray
     safeguards: list
+    #: Proximal steps the kernel retried with a larger mu (as ``Handoff``'s).
+    retries: int = 0
 
 
 def lean_applies(qp) -> bool:
@@ -127,7 +129,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
     (``_active_set.maximiser_on_line``), else to Illinois' root of the slope.
     Returns :class:`Converged` or :class:`Handoff`.
     """
-    As, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
+    As, start, index, value, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
     if seed is None:
         lower = upper = np.zeros(qp.n, dtype=np.uint8)
     else:
@@ -152,6 +154,9 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
         retries,
     ) = _lean.newton_loop(
         As,
+        start,
+        index,
+        value,
         rows,
         eps_abs,
         qp.q,
@@ -181,7 +186,9 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
     )
     if converged:
         partition = Partition(lower.view(bool), upper.view(bool))
-        return Converged(y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards)
+        return Converged(
+            y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards, retries
+        )
     return Handoff(y, steps, safeguards, mu, anchor, stop, retries)
 
 

@@ -143,17 +143,20 @@ def test_one_in_a_billion_inside_capacity_needs_no_crossover():
 
 
 @pytest.mark.skipif(not COMPILED, reason="the compiled kernel is not built")
-def test_at_capacity_the_polish_follows_the_compiled_steps(monkeypatch):
+def test_at_capacity_the_kernel_refines_the_last_piece(monkeypatch):
     # A full-body pose (71 x 416) with torques 1e-6 of the box inside what
     # the muscles can produce: 55 compiled steps end on the exact partition
-    # with a residual of rounding, and the polish follows at once. Until
-    # session 12 the kernel stopped at 50 steps, and the numpy iteration's
-    # stall test, reset by the residual's rounding noise, took 10-26 more.
+    # with a residual of rounding (q + A'y cancels: |y| ~ 1e3, |x| <= 1).
+    # Until session 12 the kernel stopped at 50 steps, and the numpy
+    # iteration's stall test, reset by the residual's rounding noise, took
+    # 10-26 more; until session 25 the kernel handed that partition to the
+    # numpy polish (0.6 ms of a 2 ms solve). Now the kernel refines the
+    # piece's KKT system itself, x_F apart from y.
     problem = at_capacity(_full_body_poses()[2], 1e-6, 2)
-    sol, handoff = _solve_recording(monkeypatch, problem)
-    assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.steps > 50
-    assert "augmented_polish" in sol.extras["safeguards"]
-    assert sol.extras["iterations"] == handoff.steps - 1
+    sol, lean = _solve_recording(monkeypatch, problem)
+    assert isinstance(lean, _newton.Converged) and lean.steps > 50
+    assert "augmented_polish" not in sol.extras["safeguards"]
+    assert sol.extras["iterations"] == lean.steps - 1
     _assert_daqp_x(problem, sol)
 
 
@@ -203,11 +206,13 @@ def test_at_capacity_a_proximal_step_without_increase_is_retried(monkeypatch):
     # found no increase. Until session 14 the kernel stopped there after 76
     # steps and the numpy iteration took 22 more (1 ms each); the kernel now
     # retries with a 100x stronger proximal term and reaches the final
-    # partition itself.
+    # partition itself, whose rounding it refines (since session 25; until
+    # then the numpy polish did).
     problem = _sweep_problem(145)
-    sol, handoff = _solve_recording(monkeypatch, problem)
-    assert handoff.reason == _newton.ROUNDING_ON_ONE_PIECE and handoff.retries > 0
-    assert sol.extras["iterations"] == handoff.steps - 1
+    sol, lean = _solve_recording(monkeypatch, problem)
+    assert isinstance(lean, _newton.Converged) and lean.retries > 0
+    assert "augmented_polish" not in sol.extras["safeguards"]
+    assert sol.extras["iterations"] == lean.steps - 1
     _assert_daqp_x(problem, sol)
 
 
