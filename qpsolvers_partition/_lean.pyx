@@ -317,21 +317,115 @@ cdef double _abs_column_dot(const Columns* A, Py_ssize_t j, const double[::1] v)
     return total
 
 
-cdef int _cholesky(double[:, ::1] L) noexcept nogil:
-    """LAPACK's Cholesky of L in place; nonzero when L is not positive definite.
+cdef struct Factor:
+    # The Cholesky factor of S (or of S + mu I): dense, in ``dense`` (an
+    # m x m array whose C-ordered lower triangle is LAPACK's upper one), or,
+    # when ``dense`` is NULL, sparse in the order ``perm`` of
+    # :func:`cholesky_pattern`: column k of the permuted S's upper triangle
+    # has the rows ``Ci[Cp[k]:Cp[k + 1]]`` (k last), column j of L the
+    # slots ``Lp[j]:Lp[j + 1]`` (its diagonal first), ``parent`` is the
+    # elimination tree; ``Li``, ``Lx``, ``x``, ``stack``, ``mark`` and
+    # ``slot`` are work space.
+    int m
+    double* dense
+    const int* perm
+    const int* Cp
+    const int* Ci
+    const int* Lp
+    const int* parent
+    int* Li
+    double* Lx
+    double* x
+    int* stack
+    int* mark
+    int* slot
+
+
+cdef int _cholesky(double* L, int m) noexcept nogil:
+    """LAPACK's Cholesky of the m x m L in place; nonzero when L is not positive definite.
 
     The C-ordered lower triangle is LAPACK's (column-major) upper one.
     """
-    cdef int m = <int>L.shape[0], info = 0
+    cdef int info = 0
     if m < UNBLOCKED_MAX:
-        dpotf2(b"U", &m, &L[0, 0], &m, &info)
+        dpotf2(b"U", &m, L, &m, &info)
     else:
-        dpotrf(b"U", &m, &L[0, 0], &m, &info)
+        dpotrf(b"U", &m, L, &m, &info)
     return info
 
 
-cdef int _factor(double[:, ::1] S, double[:, ::1] L, int n_free) noexcept nogil:
-    """Cholesky of S into L; 1 when S is numerically singular (A_F lost rank).
+cdef int _row_pattern(const Factor* F, int k) noexcept nogil:
+    """The columns of L's row k left of the diagonal, in ``F.stack[top:m]``; returns top.
+
+    The elimination tree's paths from the entries of the permuted S's
+    column k (CSparse's ereach): in the order in which each column is
+    complete before it is used.
+    """
+    cdef int top = F.m, p, i, length
+    F.mark[k] = k
+    for p in range(F.Cp[k], F.Cp[k + 1]):
+        i = F.Ci[p]
+        if i >= k:
+            continue
+        length = 0
+        while F.mark[i] != k:
+            F.stack[length] = i
+            length += 1
+            F.mark[i] = k
+            i = F.parent[i]
+        while length > 0:
+            length -= 1
+            top -= 1
+            F.stack[top] = F.stack[length]
+    return top
+
+
+cdef int _sparse_cholesky(const Factor* F, double[:, ::1] S, double mu,
+                          double* low) noexcept nogil:
+    """Up-looking Cholesky of P (S + mu I) P' into F (CSparse's cs_chol); 1 if not definite.
+
+    S is read in its lower triangle at the entries of the analysed pattern
+    (that of every column free, which holds each free set's). ``low``: the
+    smallest pivot L_kk.
+    """
+    cdef int m = F.m, k, p, q, i, top, row, col
+    cdef double d, lki
+    low[0] = INFINITY
+    for k in range(m):
+        F.mark[k] = -1
+        F.slot[k] = F.Lp[k]
+        F.x[k] = 0.0
+    for k in range(m):
+        top = _row_pattern(F, k)
+        for p in range(F.Cp[k], F.Cp[k + 1]):
+            row = F.perm[F.Ci[p]]
+            col = F.perm[k]
+            F.x[F.Ci[p]] = S[row, col] if row >= col else S[col, row]
+        d = F.x[k] + mu
+        F.x[k] = 0.0
+        for q in range(top, m):
+            i = F.stack[q]
+            lki = F.x[i] / F.Lx[F.Lp[i]]
+            F.x[i] = 0.0
+            for p in range(F.Lp[i] + 1, F.slot[i]):
+                F.x[F.Li[p]] -= F.Lx[p] * lki
+            d -= lki * lki
+            p = F.slot[i]
+            F.slot[i] += 1
+            F.Li[p] = k
+            F.Lx[p] = lki
+        if not d > 0.0:
+            return 1
+        p = F.slot[k]
+        F.slot[k] += 1
+        F.Li[p] = k
+        F.Lx[p] = sqrt(d)
+        low[0] = _smaller(low[0], F.Lx[p])
+    return 0
+
+
+cdef int _factor(double[:, ::1] S, const Factor* F, int n_free) noexcept nogil:
+    """Cholesky of S into F; 1 when S is numerically singular (A_F lost rank).
 
     With fewer free variables (``n_free``) than rows S is singular whatever
     its computed pivots, which the rounding of downdates (up to eps times
@@ -340,6 +434,7 @@ cdef int _factor(double[:, ::1] S, double[:, ::1] L, int n_free) noexcept nogil:
     """
     cdef int m = <int>S.shape[0], i
     cdef double top = _top(S), low
+    cdef double* L = F.dense
     if n_free < m or not top > 0.0:
         return 1
     for i in range(m):
@@ -349,13 +444,17 @@ cdef int _factor(double[:, ::1] S, double[:, ::1] L, int n_free) noexcept nogil:
         # 747 Cholesky factorisations undone, the same steps and answers.
         if not S[i, i] > RANK_TOL * top:
             return 1
-    memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
-    if _cholesky(L) != 0:
-        return 1
-    low = L[0, 0]
-    for i in range(m):
-        if L[i, i] < low:
-            low = L[i, i]
+    if F.dense == NULL:
+        if _sparse_cholesky(F, S, 0.0, &low) != 0:
+            return 1
+    else:
+        memcpy(L, &S[0, 0], m * m * sizeof(double))
+        if _cholesky(L, m) != 0:
+            return 1
+        low = L[0]
+        for i in range(m):
+            if L[i * m + i] < low:
+                low = L[i * m + i]
     if low * low <= RANK_TOL * top:
         return 1
     return 0
@@ -376,33 +475,145 @@ cdef double _scale_of(double[:, ::1] S) noexcept nogil:
     return top if top > 0.0 else 1.0
 
 
-cdef double _factor_shifted(double[:, ::1] S, double[:, ::1] L, double mu) noexcept nogil:
-    """Cholesky of S + mu I into L, mu raised until rounding in S cannot defeat it.
+cdef double _factor_shifted(double[:, ::1] S, const Factor* F, double mu) noexcept nogil:
+    """Cholesky of S + mu I into F, mu raised until rounding in S cannot defeat it.
 
     ``_kkt.factor_shifted``; returns the shift used.
     """
     cdef int m = <int>S.shape[0], i
-    cdef double top = _top(S)
+    cdef double top = _top(S), low
+    cdef double* L = F.dense
     if not top > 0.0:
         top = 2.2250738585072014e-308
     if mu < RANK_TOL * top:
         mu = RANK_TOL * top
     while True:
-        memcpy(&L[0, 0], &S[0, 0], m * m * sizeof(double))
-        for i in range(m):
-            L[i, i] += mu
-        if _cholesky(L) == 0:
-            return mu
+        if F.dense == NULL:
+            if _sparse_cholesky(F, S, mu, &low) == 0:
+                return mu
+        else:
+            memcpy(L, &S[0, 0], m * m * sizeof(double))
+            for i in range(m):
+                L[i * m + i] += mu
+            if _cholesky(L, m) == 0:
+                return mu
         mu *= 10.0
 
 
-cdef void _solve(double[:, ::1] L, double[::1] g, double[::1] step) noexcept nogil:
+cdef void _solve(const Factor* F, double[::1] g, double[::1] step) noexcept nogil:
+    """step = S^-1 g through the factor."""
     # Two triangular solves of one vector (BLAS-2): LAPACK's dpotrs goes
     # through dtrsm, whose packing copies cost a third of it at m = 71.
-    cdef int m = <int>L.shape[0], one = 1
-    memcpy(&step[0], &g[0], m * sizeof(double))
-    dtrsv(b"U", b"T", b"N", &m, &L[0, 0], &m, &step[0], &one)
-    dtrsv(b"U", b"N", b"N", &m, &L[0, 0], &m, &step[0], &one)
+    cdef int m = F.m, one = 1, j, p
+    cdef double v
+    if F.dense != NULL:
+        memcpy(&step[0], &g[0], m * sizeof(double))
+        dtrsv(b"U", b"T", b"N", &m, F.dense, &m, &step[0], &one)
+        dtrsv(b"U", b"N", b"N", &m, F.dense, &m, &step[0], &one)
+        return
+    for j in range(m):
+        F.x[j] = g[F.perm[j]]
+    for j in range(m):
+        v = F.x[j] / F.Lx[F.Lp[j]]
+        F.x[j] = v
+        for p in range(F.Lp[j] + 1, F.Lp[j + 1]):
+            F.x[F.Li[p]] -= F.Lx[p] * v
+    for j in range(m - 1, -1, -1):
+        v = F.x[j]
+        for p in range(F.Lp[j] + 1, F.Lp[j + 1]):
+            v -= F.Lx[p] * F.x[F.Li[p]]
+        F.x[j] = v / F.Lx[F.Lp[j]]
+    for j in range(m):
+        step[F.perm[j]] = F.x[j]
+
+
+def schur_pattern(const int[::1] start, const int[::1] index, int m):
+    """The pattern of A A' from A's compressed columns: (indptr, indices), both
+    triangles, no diagonal, in :func:`_ordering.approximate_minimum_degree`'s form."""
+    cdef Py_ssize_t n = start.shape[0] - 1, j, p, q, i, k, count = 0
+    linked_arr = np.zeros((m, m), dtype=np.uint8)
+    indptr_arr = np.zeros(m + 1, dtype=np.intp)
+    cdef unsigned char[:, ::1] linked = linked_arr
+    cdef Py_ssize_t[::1] indptr = indptr_arr
+    with nogil:
+        for j in range(n):
+            for p in range(start[j], start[j + 1]):
+                for q in range(start[j], start[j + 1]):
+                    linked[index[p], index[q]] = 1
+        for i in range(m):
+            linked[i, i] = 0
+            for k in range(m):
+                count += linked[i, k]
+            indptr[i + 1] = count
+    indices_arr = np.empty(count, dtype=np.intp)
+    cdef Py_ssize_t[::1] indices = indices_arr
+    with nogil:
+        count = 0
+        for i in range(m):
+            for k in range(m):
+                if linked[i, k]:
+                    indices[count] = k
+                    count += 1
+    return indptr_arr, indices_arr
+
+
+def cholesky_pattern(const Py_ssize_t[::1] indptr, const Py_ssize_t[::1] indices, order):
+    """The analysis of :class:`Factor` for a pattern and an elimination order.
+
+    ``indptr``, ``indices``: a symmetric pattern as :func:`schur_pattern`
+    gives; ``order[k]``: the row eliminated k-th. Returns ``(perm, Cp, Ci,
+    Lp, parent)`` (int arrays; see ``Factor``); L has ``Lp[m]`` entries.
+    """
+    cdef Py_ssize_t m = indptr.shape[0] - 1, k, p, i, nxt, node, count = 0
+    perm_arr = np.ascontiguousarray(order, dtype=np.intc)
+    position_arr = np.empty(m, dtype=np.intc)
+    Cp_arr = np.zeros(m + 1, dtype=np.intc)
+    Ci_arr = np.empty(indptr[m] // 2 + m + 1, dtype=np.intc)
+    parent_arr = np.full(m, -1, dtype=np.intc)
+    ancestor_arr = np.full(m, -1, dtype=np.intc)
+    counts_arr = np.ones(m, dtype=np.intc)
+    mark_arr = np.full(m, -1, dtype=np.intc)
+    Lp_arr = np.zeros(m + 1, dtype=np.intc)
+    cdef int[::1] perm = perm_arr, position = position_arr, Cp = Cp_arr, Ci = Ci_arr
+    cdef int[::1] parent = parent_arr, ancestor = ancestor_arr, counts = counts_arr
+    cdef int[::1] mark = mark_arr, Lp = Lp_arr
+    with nogil:
+        for k in range(m):
+            position[perm[k]] = <int>k
+        # Column k of the permuted pattern's upper triangle, k itself last
+        # (rows within a column in any order: only the tree walks read them).
+        for k in range(m):
+            node = perm[k]
+            for p in range(indptr[node], indptr[node + 1]):
+                i = position[indices[p]]
+                if i < k:
+                    Ci[count] = <int>i
+                    count += 1
+            Ci[count] = <int>k
+            count += 1
+            Cp[k + 1] = <int>count
+        # The elimination tree (CSparse's cs_etree, with path compression).
+        for k in range(m):
+            for p in range(Cp[k], Cp[k + 1] - 1):
+                i = Ci[p]
+                while i != -1 and i < k:
+                    nxt = ancestor[i]
+                    ancestor[i] = <int>k
+                    if nxt == -1:
+                        parent[i] = <int>k
+                    i = nxt
+        # Column counts: row k of L holds the tree's paths from column k's entries.
+        for k in range(m):
+            mark[k] = <int>k
+            for p in range(Cp[k], Cp[k + 1] - 1):
+                i = Ci[p]
+                while mark[i] != k:
+                    mark[i] = <int>k
+                    counts[i] += 1
+                    i = parent[i]
+        for k in range(m):
+            Lp[k + 1] = Lp[k] + counts[k]
+    return perm_arr, Cp_arr, Ci_arr, Lp_arr, parent_arr
 
 
 def prepare(const double[:, ::1] A, const double[::1] b_in):
@@ -834,7 +1045,7 @@ cdef double _certificate_margin(const Columns* A, const double[::1] lb,
 cdef bint _refined_on_piece(const Columns* A, const double[::1] q, const double[::1] p,
                             const double[::1] inv_p, const double[::1] lb, const double[::1] ub,
                             const double[::1] b, const unsigned char[::1] free,
-                            double[:, ::1] L, double[::1] y, double[::1] c, double[::1] x,
+                            const Factor* L, double[::1] y, double[::1] c, double[::1] x,
                             double[::1] g, double[::1] r, double[::1] w, double[::1] rhs,
                             double[::1] dy, double tol, const double[::1] row_sum,
                             const double[::1] abs_b, const double[::1] floor,
@@ -933,6 +1144,11 @@ def newton_loop(
     const int[::1] col_start,
     const int[::1] col_index,
     const double[::1] col_value,
+    const int[::1] perm,
+    const int[::1] schur_start,
+    const int[::1] schur_index,
+    const int[::1] factor_start,
+    const int[::1] parent,
     const double[:, ::1] rows,
     double eps_abs,
     const double[::1] q,
@@ -978,7 +1194,10 @@ def newton_loop(
     (rounding) or ``max_steps`` stop the loop.
 
     ``As``, ``col_start``, ``col_index``, ``col_value`` and ``rows`` are
-    what :func:`prepare` returns; ``eps_abs`` is the absolute tolerance of the
+    what :func:`prepare` returns; ``perm``, ``schur_start``,
+    ``schur_index``, ``factor_start`` and ``parent`` what
+    :func:`cholesky_pattern` returns for the pattern of A A' (S is then
+    factored sparse, else dense: empty arrays); ``eps_abs`` is the absolute tolerance of the
     caller's rows. Past ``deadline`` (a ``time.perf_counter`` value;
     infinite: none), checked after each step's convergence test, the loop
     stops. A must have rows (m > 0: LAPACK's
@@ -1037,7 +1256,31 @@ def newton_loop(
     o += (8 + 2 * CHUNK) * m
     cdef const double[::1] row_sum = rows[1], b = rows[2], abs_b = rows[3]
     cdef double[:, ::1] S = <double[:m, :m]> &work[o]
-    cdef double[:, ::1] L = <double[:m, :m]> &work[o + m * m]
+    cdef double[:, ::1] L_dense = <double[:m, :m]> &work[o + m * m]
+    # The factor of S: sparse where :func:`cholesky_pattern` was given.
+    cdef Py_ssize_t entries = factor_start[m] if factor_start.shape[0] == m + 1 else 1
+    Li_arr = np.empty(entries, dtype=np.intc)
+    marks_arr = np.empty(3 * m + 1, dtype=np.intc)
+    Lx_arr = np.zeros(entries + m + 1)
+    cdef int[::1] Li = Li_arr, marks = marks_arr
+    cdef double[::1] Lx = Lx_arr
+    cdef Factor factor
+    factor.m = m
+    factor.dense = &L_dense[0, 0]
+    if factor_start.shape[0] == m + 1:
+        factor.dense = NULL
+        factor.perm = &perm[0]
+        factor.Cp = &schur_start[0]
+        factor.Ci = &schur_index[0]
+        factor.Lp = &factor_start[0]
+        factor.parent = &parent[0]
+        factor.Li = &Li[0]
+        factor.Lx = &Lx[0]
+        factor.x = &Lx[entries]
+        factor.stack = &marks[0]
+        factor.mark = &marks[m]
+        factor.slot = &marks[2 * m]
+    cdef const Factor* L = &factor
     # Where a step starts, c = q + A'y, and A' step: the line search's trial
     # points cost O(n) each, not two products with A.
     cdef double[::1] c0 = work[o + 2 * m * m:o + 2 * m * m + n]

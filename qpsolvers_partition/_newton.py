@@ -34,6 +34,10 @@ try:
     from . import _lean
 except ImportError:  # not built (a source checkout without a compiler)
     _lean = None
+try:
+    from ._ordering import approximate_minimum_degree
+except ImportError:  # not built: S is factored dense
+    approximate_minimum_degree = None
 
 #: Whether the compiled kernel is in use (else the numpy fallback, slower).
 COMPILED = _lean is not None
@@ -64,6 +68,10 @@ CERTIFICATE_MARGIN = 1e-9
 # 50-80, and each step the globalised iteration takes in numpy costs about
 # 1 ms against the kernel's 80 us.
 MAX_STEPS = 500
+# Rows from which, and L's entries relative to a dense triangle's up to
+# which, the kernel factors S sparse (``_sparse_factor``).
+SPARSE_FACTOR_ROWS = 48
+SPARSE_FACTOR_FILL = 0.5
 # The kernel's reason (``_lean.STOPS``) for a full Newton step that kept its
 # free set and left a residual: rounding, for the polish.
 ROUNDING_ON_ONE_PIECE = "rounding on one piece"
@@ -130,6 +138,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
     Returns :class:`Converged` or :class:`Handoff`.
     """
     As, start, index, value, rows = _lean.prepare(np.ascontiguousarray(qp.A), qp.b)
+    factor = _sparse_factor(start, index, qp.m)
     if seed is None:
         lower = upper = np.zeros(qp.n, dtype=np.uint8)
     else:
@@ -157,6 +166,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
         start,
         index,
         value,
+        *factor,
         rows,
         eps_abs,
         qp.q,
@@ -190,6 +200,26 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
             y, x, partition, g, abs_Ax, ATy, residual, steps, rows[0], safeguards, retries
         )
     return Handoff(y, steps, safeguards, mu, anchor, stop, retries)
+
+
+def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
+    """The kernel's analysis for a sparse Cholesky of S, or five empty arrays (dense).
+
+    Where A is stored compressed (``start`` not empty) with at least
+    ``SPARSE_FACTOR_ROWS`` rows, S = A_F D A_F' is sparse too: MyoSuite's
+    full body (71 rows) has 1249 of its 5041 entries, and in an approximate
+    minimum degree order its L 660 of the 2556 of a dense one. The dense
+    unblocked Cholesky there took half of each step. The order and L's
+    pattern are those of every column free, which hold any free set's.
+    """
+    empty = np.zeros(0, dtype=np.intc)
+    if start.size == 0 or m < SPARSE_FACTOR_ROWS or approximate_minimum_degree is None:
+        return (empty,) * 5
+    indptr, indices = _lean.schur_pattern(start, index, m)
+    analysis = _lean.cholesky_pattern(indptr, indices, approximate_minimum_degree(indptr, indices))
+    if analysis[3][-1] > SPARSE_FACTOR_FILL * (m * (m + 1) // 2):
+        return (empty,) * 5
+    return analysis
 
 
 def numpy_steps(dual, tol: float, floor: np.ndarray, y, free, g0, max_steps: int):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 from problems import qpsolvers_kkt_rel, random_problem, solve
-from test_muscles import as_problem
+from test_muscles import _full_body_poses, as_problem
 
 from comparisons.corpora.synthetic import muscle_problem
 from qpsolvers_partition import _newton, _residuals, _validation
@@ -97,6 +97,70 @@ def test_kernel_reports_the_partition_of_the_numpy_loop(seed):
     pinned = np.flatnonzero(problem.lb == problem.ub)
     assert set(pinned) <= set(compiled.extras["active_set"].lb_indices)
     assert compiled.extras["active_set"].ub_indices  # load 10 puts some at ub
+
+
+def _solve_in_formats(problem, sparse_factor: bool = False) -> tuple:
+    """The solution with the kernel on A's compressed columns, then on the dense array.
+
+    With ``sparse_factor`` the first factors S sparse whatever its size.
+    """
+    found = []
+    for density in (1.0, 0.0):  # every A compressed, then every A dense
+        with pytest.MonkeyPatch.context() as monkeypatch:
+            monkeypatch.setattr(lean, "SPARSE_DENSITY", density)
+            if sparse_factor:
+                monkeypatch.setattr(_newton, "SPARSE_FACTOR_ROWS", 1)
+                monkeypatch.setattr(_newton, "SPARSE_FACTOR_FILL", 1.0)
+            found.append(solve(problem))
+    return tuple(found)
+
+
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 40),
+    m=st.integers(1, 8),
+    load=st.sampled_from([0.1, 1.0, 10.0]),
+    kept=st.sampled_from([0.05, 0.2, 0.5, 1.0]),
+    sparse_factor=st.booleans(),
+)
+def test_compressed_and_dense_columns_agree(seed, n, m, load, kept, sparse_factor):
+    """The kernel on A's compressed columns and on the dense array: the same answers.
+
+    A keeps each entry with probability ``kept`` (columns and rows of zeros
+    included); with ``sparse_factor`` the compressed solve factors S by the
+    sparse Cholesky at any size (by default only from 48 rows). Rounding
+    differs between the two (entry by entry against BLAS), so: the same
+    status, both KKT to 1e-9, x within 1e-8.
+    """
+    problem = random_problem(seed, n, min(m, n), load=load)
+    mask = np.random.default_rng(seed).random(problem.A.shape) < kept
+    problem.A = np.where(mask, problem.A, 0.0)
+    compressed, dense = _solve_in_formats(problem, sparse_factor)
+    assert compressed.extras["status"] == dense.extras["status"]
+    if dense.found:
+        assert qpsolvers_kkt_rel(compressed) <= 1e-9 and qpsolvers_kkt_rel(dense) <= 1e-9
+        scale = 1.0 + np.abs(dense.x).max()
+        np.testing.assert_allclose(compressed.x, dense.x, rtol=0, atol=1e-8 * scale)
+
+
+@pytest.mark.parametrize("delta", [1e-6, 1e-2])
+def test_compressed_columns_at_capacity(delta, monkeypatch):
+    # A full-body pose 71 x 416 (7.5 % of A nonzero: compressed by default,
+    # and S factored sparse, L with 724 entries) with torques delta inside
+    # capacity: the same answer as on dense A with S factored dense.
+    analyses = []
+    original = _newton._sparse_factor
+    monkeypatch.setattr(
+        _newton, "_sparse_factor", lambda *a: analyses.append(original(*a)) or analyses[-1]
+    )
+    from comparisons.bench import at_capacity
+
+    problem = at_capacity(_full_body_poses()[0], delta, 0)
+    compressed, dense = _solve_in_formats(problem)
+    assert analyses[0][3].size == 72 and analyses[1][3].size == 0  # sparse L, then dense
+    assert compressed.found and dense.found
+    assert qpsolvers_kkt_rel(compressed) <= 1e-12 and qpsolvers_kkt_rel(dense) <= 1e-12
+    np.testing.assert_allclose(compressed.x, dense.x, rtol=0, atol=1e-9)
 
 
 def test_kernel_products_in_many_column_blocks(monkeypatch):

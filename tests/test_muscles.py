@@ -166,6 +166,10 @@ def test_at_capacity_nearly_linear_steps_are_extended_in_the_kernel(monkeypatch)
     # linear piece, where the maximiser lies beyond the unit step. Until
     # session 12 the kernel handed such a step to the numpy iteration (1 ms
     # a step against 80 us); it now extends it itself, as that one does.
+    # With S factored dense: the sparse factor's rounding (the default at
+    # 71 rows since session 25) takes this problem along another path,
+    # without such a step.
+    monkeypatch.setattr(_newton, "SPARSE_FACTOR_ROWS", 10**9)
     body = _full_body_poses()
     base = at_capacity(body[21 % len(body)], 1e-6, 21)
     p = 10.0 ** np.random.default_rng(21).uniform(-1, 1, base.q.size)
