@@ -321,23 +321,25 @@ cdef struct Factor:
     # The Cholesky factor of S (or of S + mu I): dense, in ``dense`` (an
     # m x m array whose C-ordered lower triangle is LAPACK's upper one), or,
     # when ``dense`` is NULL, sparse in the order ``perm`` of
-    # :func:`cholesky_pattern`: column k of the permuted S's upper triangle
-    # has the rows ``Ci[Cp[k]:Cp[k + 1]]`` (k last), column j of L the
-    # slots ``Lp[j]:Lp[j + 1]`` (its diagonal first), ``parent`` is the
-    # elimination tree; ``Li``, ``Lx``, ``x``, ``stack``, ``mark`` and
-    # ``slot`` are work space.
+    # :func:`cholesky_pattern`, whose other arrays these are: the permuted
+    # S's upper triangle by columns (column k: rows ``Ci[Cp[k]:Cp[k + 1]]``,
+    # k last, read at the offsets ``Coff`` of the C-ordered S's lower
+    # triangle), L by columns (column j: rows ``Li[Lp[j]:Lp[j + 1]]``, its
+    # diagonal first) and L's rows left of the diagonal (row k: columns
+    # ``Rs[Rp[k]:Rp[k + 1]]``, in the order in which each is complete
+    # before it is used). ``Lx``, ``x`` and ``slot`` are work space.
     int m
     double* dense
     const int* perm
     const int* Cp
     const int* Ci
+    const int* Coff
     const int* Lp
-    const int* parent
-    int* Li
+    const int* Li
+    const int* Rp
+    const int* Rs
     double* Lx
     double* x
-    int* stack
-    int* mark
     int* slot
 
 
@@ -354,73 +356,40 @@ cdef int _cholesky(double* L, int m) noexcept nogil:
     return info
 
 
-cdef int _row_pattern(const Factor* F, int k) noexcept nogil:
-    """The columns of L's row k left of the diagonal, in ``F.stack[top:m]``; returns top.
-
-    The elimination tree's paths from the entries of the permuted S's
-    column k (CSparse's ereach): in the order in which each column is
-    complete before it is used.
-    """
-    cdef int top = F.m, p, i, length
-    F.mark[k] = k
-    for p in range(F.Cp[k], F.Cp[k + 1]):
-        i = F.Ci[p]
-        if i >= k:
-            continue
-        length = 0
-        while F.mark[i] != k:
-            F.stack[length] = i
-            length += 1
-            F.mark[i] = k
-            i = F.parent[i]
-        while length > 0:
-            length -= 1
-            top -= 1
-            F.stack[top] = F.stack[length]
-    return top
-
-
 cdef int _sparse_cholesky(const Factor* F, double[:, ::1] S, double mu,
                           double* low) noexcept nogil:
     """Up-looking Cholesky of P (S + mu I) P' into F (CSparse's cs_chol); 1 if not definite.
 
     S is read in its lower triangle at the entries of the analysed pattern
-    (that of every column free, which holds each free set's). ``low``: the
-    smallest pivot L_kk.
+    (that of every column free, which holds each free set's), whose rows
+    of L were found once (:func:`cholesky_pattern`). ``low``: the smallest
+    pivot L_kk.
     """
-    cdef int m = F.m, k, p, q, i, top, row, col
+    cdef int m = F.m, k, p, q, i
     cdef double d, lki
+    cdef const double* values = &S[0, 0]
     low[0] = INFINITY
     for k in range(m):
-        F.mark[k] = -1
-        F.slot[k] = F.Lp[k]
+        F.slot[k] = F.Lp[k] + 1
         F.x[k] = 0.0
     for k in range(m):
-        top = _row_pattern(F, k)
         for p in range(F.Cp[k], F.Cp[k + 1]):
-            row = F.perm[F.Ci[p]]
-            col = F.perm[k]
-            F.x[F.Ci[p]] = S[row, col] if row >= col else S[col, row]
+            F.x[F.Ci[p]] = values[F.Coff[p]]
         d = F.x[k] + mu
         F.x[k] = 0.0
-        for q in range(top, m):
-            i = F.stack[q]
+        for q in range(F.Rp[k], F.Rp[k + 1]):
+            i = F.Rs[q]
             lki = F.x[i] / F.Lx[F.Lp[i]]
             F.x[i] = 0.0
             for p in range(F.Lp[i] + 1, F.slot[i]):
                 F.x[F.Li[p]] -= F.Lx[p] * lki
             d -= lki * lki
-            p = F.slot[i]
+            F.Lx[F.slot[i]] = lki
             F.slot[i] += 1
-            F.Li[p] = k
-            F.Lx[p] = lki
         if not d > 0.0:
             return 1
-        p = F.slot[k]
-        F.slot[k] += 1
-        F.Li[p] = k
-        F.Lx[p] = sqrt(d)
-        low[0] = _smaller(low[0], F.Lx[p])
+        F.Lx[F.Lp[k]] = sqrt(d)
+        low[0] = _smaller(low[0], F.Lx[F.Lp[k]])
     return 0
 
 
@@ -562,21 +531,27 @@ def cholesky_pattern(const Py_ssize_t[::1] indptr, const Py_ssize_t[::1] indices
 
     ``indptr``, ``indices``: a symmetric pattern as :func:`schur_pattern`
     gives; ``order[k]``: the row eliminated k-th. Returns ``(perm, Cp, Ci,
-    Lp, parent)`` (int arrays; see ``Factor``); L has ``Lp[m]`` entries.
+    Coff, Lp, Li, Rp, Rs)`` (int arrays; see ``Factor``); L has ``Lp[m]``
+    entries.
     """
-    cdef Py_ssize_t m = indptr.shape[0] - 1, k, p, i, nxt, node, count = 0
+    cdef Py_ssize_t m = indptr.shape[0] - 1, k, p, i, nxt, node, count = 0, length, top
+    cdef int a, b
     perm_arr = np.ascontiguousarray(order, dtype=np.intc)
     position_arr = np.empty(m, dtype=np.intc)
     Cp_arr = np.zeros(m + 1, dtype=np.intc)
     Ci_arr = np.empty(indptr[m] // 2 + m + 1, dtype=np.intc)
+    Coff_arr = np.empty(indptr[m] // 2 + m + 1, dtype=np.intc)
     parent_arr = np.full(m, -1, dtype=np.intc)
     ancestor_arr = np.full(m, -1, dtype=np.intc)
     counts_arr = np.ones(m, dtype=np.intc)
     mark_arr = np.full(m, -1, dtype=np.intc)
+    stack_arr = np.empty(m + 1, dtype=np.intc)
     Lp_arr = np.zeros(m + 1, dtype=np.intc)
+    Rp_arr = np.zeros(m + 1, dtype=np.intc)
     cdef int[::1] perm = perm_arr, position = position_arr, Cp = Cp_arr, Ci = Ci_arr
-    cdef int[::1] parent = parent_arr, ancestor = ancestor_arr, counts = counts_arr
-    cdef int[::1] mark = mark_arr, Lp = Lp_arr
+    cdef int[::1] Coff = Coff_arr, parent = parent_arr, ancestor = ancestor_arr
+    cdef int[::1] counts = counts_arr, mark = mark_arr, stack = stack_arr
+    cdef int[::1] Lp = Lp_arr, Rp = Rp_arr
     with nogil:
         for k in range(m):
             position[perm[k]] = <int>k
@@ -602,7 +577,7 @@ def cholesky_pattern(const Py_ssize_t[::1] indptr, const Py_ssize_t[::1] indices
                     if nxt == -1:
                         parent[i] = <int>k
                     i = nxt
-        # Column counts: row k of L holds the tree's paths from column k's entries.
+        # Row k of L: the tree's paths from column k's entries (counted here).
         for k in range(m):
             mark[k] = <int>k
             for p in range(Cp[k], Cp[k + 1] - 1):
@@ -613,7 +588,42 @@ def cholesky_pattern(const Py_ssize_t[::1] indptr, const Py_ssize_t[::1] indices
                     i = parent[i]
         for k in range(m):
             Lp[k + 1] = Lp[k] + counts[k]
-    return perm_arr, Cp_arr, Ci_arr, Lp_arr, parent_arr
+    Rs_arr = np.empty(max(Lp_arr[m] - m, 1), dtype=np.intc)
+    Li_arr = np.empty(max(Lp_arr[m], 1), dtype=np.intc)
+    cdef int[::1] Rs = Rs_arr, Li = Li_arr
+    with nogil:
+        # The rows of L in topological order (CSparse's ereach) and, from
+        # them, L's row indices column by column (rows ascending).
+        for k in range(m):
+            mark[k] = -1
+            counts[k] = Lp[k] + 1
+            Li[Lp[k]] = <int>k
+        for k in range(m):
+            a = perm[k]
+            for p in range(Cp[k], Cp[k + 1]):
+                b = perm[Ci[p]]
+                Coff[p] = a * <int>m + b if a >= b else b * <int>m + a
+            mark[k] = <int>k
+            top = m
+            for p in range(Cp[k], Cp[k + 1] - 1):
+                i = Ci[p]
+                length = 0
+                while mark[i] != k:
+                    stack[length] = <int>i
+                    length += 1
+                    mark[i] = <int>k
+                    i = parent[i]
+                while length > 0:
+                    length -= 1
+                    top -= 1
+                    stack[top] = stack[length]
+            Rp[k + 1] = Rp[k] + <int>(m - top)
+            for p in range(top, m):
+                i = stack[p]
+                Rs[Rp[k] + p - top] = <int>i
+                Li[counts[i]] = <int>k
+                counts[i] += 1
+    return perm_arr, Cp_arr, Ci_arr, Coff_arr, Lp_arr, Li_arr, Rp_arr, Rs_arr
 
 
 def prepare(const double[:, ::1] A, const double[::1] b_in):
@@ -883,7 +893,7 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
     holds 2n. -1 when rounding contradicts the bracket.
     """
     cdef Py_ssize_t n = c0.shape[0], j, e, count = 0
-    cdef double a, z, start, end, kink, left, right, value, nxt, t
+    cdef double a, z, start, end, kink, left, right, value, nxt, t, inv_w
     # The rate on the first piece, from the variables free just past lo.
     cdef double rate = -mu * dd
     for j in range(n):
@@ -892,8 +902,10 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
         # the rate beneath (p = 1e-10, w = 1e6: 1e22; a review).
         if w[j] == 0.0 or lb[j] == ub[j]:
             continue
-        a = -(c0[j] + lb[j] * p[j]) / w[j]
-        z = -(c0[j] + ub[j] * p[j]) / w[j]
+        # One division a variable, not two (a third of the search's time).
+        inv_w = -1.0 / w[j]
+        a = (c0[j] + lb[j] * p[j]) * inv_w
+        z = (c0[j] + ub[j] * p[j]) * inv_w
         start = _smaller(a, z)
         end = _larger(a, z)
         kink = w[j] * w[j] * inv_p[j]
@@ -936,12 +948,13 @@ cdef double _rate_at(const double[::1] c0, const double[::1] w, const double[::1
                      double t, double mu, double dd) noexcept nogil:
     """The slope's derivative at t: minus w_j^2 / p_j over the variables free there, minus mu s's."""
     cdef Py_ssize_t j
-    cdef double rate = -mu * dd, a, z
+    cdef double rate = -mu * dd, a, z, inv_w
     for j in range(c0.shape[0]):
         if w[j] == 0.0:
             continue
-        a = -(c0[j] + lb[j] * p[j]) / w[j]
-        z = -(c0[j] + ub[j] * p[j]) / w[j]
+        inv_w = -1.0 / w[j]
+        a = (c0[j] + lb[j] * p[j]) * inv_w
+        z = (c0[j] + ub[j] * p[j]) * inv_w
         if _smaller(a, z) < t < _larger(a, z):
             rate -= w[j] * w[j] * inv_p[j]
     return rate
@@ -1144,11 +1157,7 @@ def newton_loop(
     const int[::1] col_start,
     const int[::1] col_index,
     const double[::1] col_value,
-    const int[::1] perm,
-    const int[::1] schur_start,
-    const int[::1] schur_index,
-    const int[::1] factor_start,
-    const int[::1] parent,
+    tuple pattern,
     const double[:, ::1] rows,
     double eps_abs,
     const double[::1] q,
@@ -1194,10 +1203,9 @@ def newton_loop(
     (rounding) or ``max_steps`` stop the loop.
 
     ``As``, ``col_start``, ``col_index``, ``col_value`` and ``rows`` are
-    what :func:`prepare` returns; ``perm``, ``schur_start``,
-    ``schur_index``, ``factor_start`` and ``parent`` what
+    what :func:`prepare` returns; ``pattern`` what
     :func:`cholesky_pattern` returns for the pattern of A A' (S is then
-    factored sparse, else dense: empty arrays); ``eps_abs`` is the absolute tolerance of the
+    factored sparse), or () (dense); ``eps_abs`` is the absolute tolerance of the
     caller's rows. Past ``deadline`` (a ``time.perf_counter`` value;
     infinite: none), checked after each step's convergence test, the loop
     stops. A must have rows (m > 0: LAPACK's
@@ -1258,28 +1266,27 @@ def newton_loop(
     cdef double[:, ::1] S = <double[:m, :m]> &work[o]
     cdef double[:, ::1] L_dense = <double[:m, :m]> &work[o + m * m]
     # The factor of S: sparse where :func:`cholesky_pattern` was given.
-    cdef Py_ssize_t entries = factor_start[m] if factor_start.shape[0] == m + 1 else 1
-    Li_arr = np.empty(entries, dtype=np.intc)
-    marks_arr = np.empty(3 * m + 1, dtype=np.intc)
-    Lx_arr = np.zeros(entries + m + 1)
-    cdef int[::1] Li = Li_arr, marks = marks_arr
-    cdef double[::1] Lx = Lx_arr
+    cdef int[::1] perm, Cp, Ci, Coff, Lp, Li, Rp, Rs, slot
+    cdef double[::1] Lx
     cdef Factor factor
     factor.m = m
     factor.dense = &L_dense[0, 0]
-    if factor_start.shape[0] == m + 1:
+    if pattern:
+        perm, Cp, Ci, Coff, Lp, Li, Rp, Rs = pattern
+        Lx = np.zeros(Lp[m] + m)
+        slot = np.empty(m, dtype=np.intc)
         factor.dense = NULL
         factor.perm = &perm[0]
-        factor.Cp = &schur_start[0]
-        factor.Ci = &schur_index[0]
-        factor.Lp = &factor_start[0]
-        factor.parent = &parent[0]
+        factor.Cp = &Cp[0]
+        factor.Ci = &Ci[0]
+        factor.Coff = &Coff[0]
+        factor.Lp = &Lp[0]
         factor.Li = &Li[0]
+        factor.Rp = &Rp[0]
+        factor.Rs = &Rs[0]
         factor.Lx = &Lx[0]
-        factor.x = &Lx[entries]
-        factor.stack = &marks[0]
-        factor.mark = &marks[m]
-        factor.slot = &marks[2 * m]
+        factor.x = &Lx[Lp[m]]
+        factor.slot = &slot[0]
     cdef const Factor* L = &factor
     # Where a step starts, c = q + A'y, and A' step: the line search's trial
     # points cost O(n) each, not two products with A.

@@ -166,7 +166,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
         start,
         index,
         value,
-        *factor,
+        factor,
         rows,
         eps_abs,
         qp.q,
@@ -203,7 +203,7 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
 
 
 def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
-    """The kernel's analysis for a sparse Cholesky of S, or five empty arrays (dense).
+    """The kernel's analysis for a sparse Cholesky of S, or () (dense).
 
     Where A is stored compressed (``start`` not empty) with at least
     ``SPARSE_FACTOR_ROWS`` rows, S = A_F D A_F' is sparse too: MyoSuite's
@@ -212,13 +212,12 @@ def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
     unblocked Cholesky there took half of each step. The order and L's
     pattern are those of every column free, which hold any free set's.
     """
-    empty = np.zeros(0, dtype=np.intc)
     if start.size == 0 or m < SPARSE_FACTOR_ROWS or approximate_minimum_degree is None:
-        return (empty,) * 5
+        return ()
     indptr, indices = _lean.schur_pattern(start, index, m)
     analysis = _lean.cholesky_pattern(indptr, indices, approximate_minimum_degree(indptr, indices))
-    if analysis[3][-1] > SPARSE_FACTOR_FILL * (m * (m + 1) // 2):
-        return (empty,) * 5
+    if analysis[4][-1] > SPARSE_FACTOR_FILL * (m * (m + 1) // 2):
+        return ()
     return analysis
 
 

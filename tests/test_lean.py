@@ -157,7 +157,7 @@ def test_compressed_columns_at_capacity(delta, monkeypatch):
 
     problem = at_capacity(_full_body_poses()[0], delta, 0)
     compressed, dense = _solve_in_formats(problem)
-    assert analyses[0][3].size == 72 and analyses[1][3].size == 0  # sparse L, then dense
+    assert len(analyses[0]) == 8 and analyses[1] == ()  # S factored sparse, then dense
     assert compressed.found and dense.found
     assert qpsolvers_kkt_rel(compressed) <= 1e-12 and qpsolvers_kkt_rel(dense) <= 1e-12
     np.testing.assert_allclose(compressed.x, dense.x, rtol=0, atol=1e-9)
