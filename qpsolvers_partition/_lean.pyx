@@ -638,33 +638,40 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
     empty); and the (4, m) rows of the scales, sum_j |As_ij|, the scaled b
     and its |b|.
     """
-    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j, k = 0, nnz = 0
+    cdef Py_ssize_t m = A.shape[0], n = A.shape[1], i, j, k, e, nz, nnz = 0
     vec = np.zeros((4, m))
+    counts_arr = np.zeros(n + 1, dtype=np.intc)
     cdef double[:, ::1] v = vec
+    cdef int[::1] counts = counts_arr
     cdef double* scale = &v[0, 0]
     cdef double* total = &v[1, 0]
     cdef double* column
     cdef double top, a
     with nogil:
+        # Row by row (A is C-ordered): the scales and each column's nonzeros.
         for i in range(m):
             top = _max_abs(&A[i, 0], n)
             scale[i] = 1.0 / top if top > 0.0 else 1.0
             v[2, i] = b_in[i] * scale[i]
             v[3, i] = fabs(v[2, i])
             for j in range(n):
-                nnz += A[i, j] != 0.0
+                counts[j + 1] += A[i, j] != 0.0
+        for j in range(n):
+            nnz += counts[j + 1]
+            counts[j + 1] += counts[j]
     if nnz > SPARSE_DENSITY * m * n:
         As_arr = np.empty((m, n), order="F")
         start_arr = index_arr = np.zeros(0, dtype=np.intc)
         value_arr = np.zeros(0)
     else:
         As_arr = np.empty((m, 0), order="F")
-        start_arr = np.empty(n + 1, dtype=np.intc)
+        start_arr = counts_arr.copy()
         index_arr = np.empty(max(nnz, 1), dtype=np.intc)
         value_arr = np.empty(max(nnz, 1))
     cdef double[::1, :] As = As_arr
-    cdef int[::1] start = start_arr, index = index_arr
+    cdef int[::1] index = index_arr
     cdef double[::1] value = value_arr
+    cdef int[::1] row_nonzeros = np.empty(n + 1, dtype=np.intc)
     with nogil:
         if As.shape[1] == n:
             for j in range(n):
@@ -674,16 +681,23 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
                     column[i] = a
                     total[i] += fabs(a)
         else:
-            for j in range(n):
-                start[j] = <int>k
-                for i in range(m):
-                    if A[i, j] != 0.0:
-                        a = A[i, j] * scale[i]
-                        index[k] = <int>i
-                        value[k] = a
-                        total[i] += fabs(a)
-                        k += 1
-            start[n] = <int>k
+            # Row by row again, each entry to its column's next slot (rows
+            # ascending within a column); ``counts`` ends as the next start.
+            # A row's nonzeros are first listed without a branch (a branch
+            # an entry, mispredicted at each nonzero, took a third more).
+            for i in range(m):
+                nz = 0
+                for j in range(n):
+                    row_nonzeros[nz] = <int>j
+                    nz += A[i, j] != 0.0
+                for e in range(nz):
+                    j = row_nonzeros[e]
+                    a = A[i, j] * scale[i]
+                    k = counts[j]
+                    counts[j] += 1
+                    index[k] = <int>i
+                    value[k] = a
+                    total[i] += fabs(a)
     return As_arr, start_arr, index_arr, value_arr, vec
 
 
