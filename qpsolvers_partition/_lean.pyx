@@ -14,9 +14,13 @@ half (its matrix product less still, up to 48 rows), on a quiet machine and
 with both cores busy alike.
 
 The kernel works on the row-scaled A, column-major (m, n), so that a column
-a_j is contiguous. The Schur complement S = A_F diag(1/p_F) A_F' is kept in
-the lower triangle of a C-ordered (m, m) array, which is the upper triangle
-of the same memory in LAPACK's column-major view.
+a_j is contiguous, or, where at most ``SPARSE_DENSITY`` of A is nonzero (the
+muscle matrices: 7-30 %), on its compressed columns (``Columns``). The Schur
+complement S = A_F diag(1/p_F) A_F' is kept in the lower triangle of a
+C-ordered (m, m) array, which is the upper triangle of the same memory in
+LAPACK's column-major view; it is factored by LAPACK, or from 48 rows with A
+compressed by a sparse Cholesky in a fill-reducing order (``Factor``,
+``_newton._sparse_factor``).
 """
 
 from libc.float cimport DBL_EPSILON

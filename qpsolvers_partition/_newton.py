@@ -1,4 +1,4 @@
-"""The partitioning step in its lean form: diagonal P, dense A.
+"""The partitioning step in its lean form: diagonal P, A given dense (stored compressed if sparse).
 
 Most solves of a muscle problem are a few undamped Newton steps on the dual,
 each one a partitioning step that the Armijo test accepts at unit length. At
@@ -14,7 +14,8 @@ in the tests.
 As soon as another safeguard is needed (for the numpy loop also a singular
 Schur complement or a failed unit step; for both a nearly linear piece, a
 certificate of infeasibility, a Newton step on one quadratic piece that does
-not converge: rounding) the loop stops and hands its last accepted point,
+not converge and whose rounding the kernel's refinement of that piece does
+not remove) the loop stops and hands its last accepted point,
 and its proximal term, to the globalised iteration of ``_active_set``, which
 continues from there. Every accepted step increases the maximised function,
 so the combination keeps the guarantees of the globalised iteration.
