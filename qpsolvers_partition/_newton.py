@@ -213,7 +213,10 @@ def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
     unblocked Cholesky there took half of each step. The order and L's
     pattern are those of every column free, which hold any free set's.
     """
-    if start.size == 0 or m < SPARSE_FACTOR_ROWS or approximate_minimum_degree is None:
+    # The kernel's offsets into S are C ints: m^2 below 2^31 (S itself, m^2
+    # doubles, would then be 16 GB).
+    sized = SPARSE_FACTOR_ROWS <= m < 46341
+    if start.size == 0 or not sized or approximate_minimum_degree is None:
         return ()
     indptr, indices = _lean.schur_pattern(start, index, m)
     analysis = _lean.cholesky_pattern(indptr, indices, approximate_minimum_degree(indptr, indices))
