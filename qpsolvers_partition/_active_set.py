@@ -762,8 +762,13 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     c = qp.q + A.T @ y
     Px = dual.curv.times(x)
     grad = Px + c
+    terms = (Px, qp.q, c - qp.q)
+    scale = max(float(np.max(np.abs(t), initial=0.0)) for t in terms)
+    # A wrong sign below 1e-9 (|c_j| + 1) is rounding; with terms below 1
+    # the 1 is their size: an objective of 1e-9 passed a multiplier of the
+    # wrong sign there, x 0.3 from the minimiser (a review).
     wrong = (part.lower & ~dual.curv.pinned & (grad < 0)) | (part.upper & (grad > 0))
-    if (wrong & (np.abs(grad) > 1e-9 * (np.abs(c) + 1.0))).any():
+    if (wrong & (np.abs(grad) > 1e-9 * (np.abs(c) + min(1.0, scale)))).any():
         return None
     # Free variables must be stationary too, against the size of the terms
     # (qpsolvers' relative dual residual): with dependent rows the LU of the
@@ -771,9 +776,7 @@ def _polish(dual: DualProblem, it: _Iterate, settings: Settings) -> _Iterate | N
     # solves its rows only to the rounding of |A'||y| (seen: a dual residual
     # of 9e-3 relative, reported optimal; stress profile). Per entry against
     # |A'||y| that passes, and against |c| it refuses exact answers whose
-    # A'y cancels (|A'||y| = 1e8, c = 1e-8).
-    terms = (Px, qp.q, c - qp.q)
-    scale = max(1.0, *(float(np.max(np.abs(t), initial=0.0)) for t in terms))
+    # A'y cancels (|A'||y| = 1e8, c = 1e-8). No floor of 1, as above.
     if float(np.max(np.abs(grad[free]), initial=0.0)) > 1e-9 * scale:
         return None
     point = BoxPoint(x, part)

@@ -23,7 +23,7 @@ compressed by a sparse Cholesky in a fill-reducing order (``Factor``,
 ``_newton._sparse_factor``).
 """
 
-from libc.float cimport DBL_EPSILON
+from libc.float cimport DBL_EPSILON, DBL_MIN
 from libc.math cimport INFINITY, fabs, sqrt
 from libc.stdint cimport uint64_t
 from libc.stdlib cimport qsort
@@ -918,7 +918,9 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
         # A pinned variable is never free; its two events (qsort keeps no
         # order among ties) would add and take away a kink that can drown
         # the rate beneath (p = 1e-10, w = 1e6: 1e22; a review).
-        if w[j] == 0.0 or lb[j] == ub[j]:
+        # Below DBL_MIN (subnormal) 1 / w overflows, and such a variable
+        # moves by nothing along the line: no events, as for w = 0.
+        if fabs(w[j]) < DBL_MIN or lb[j] == ub[j]:
             continue
         # One division a variable, not two (a third of the search's time).
         inv_w = -1.0 / w[j]
@@ -968,7 +970,7 @@ cdef double _rate_at(const double[::1] c0, const double[::1] w, const double[::1
     cdef Py_ssize_t j
     cdef double rate = -mu * dd, a, z, inv_w
     for j in range(c0.shape[0]):
-        if w[j] == 0.0:
+        if fabs(w[j]) < DBL_MIN:
             continue
         inv_w = -1.0 / w[j]
         a = (c0[j] + lb[j] * p[j]) * inv_w
@@ -1098,7 +1100,7 @@ cdef bint _refined_on_piece(const Columns* A, const double[::1] q, const double[
     """
     cdef Py_ssize_t m = A.m, n = A.n, i, j
     cdef int it
-    cdef double xmax, grad, slack, scale, worst
+    cdef double xmax, grad, slack, scale, worst, unit
     for it in range(PIECE_REFINEMENTS):
         for j in range(n):
             r[j] = (p[j] * x[j] + c[j]) * inv_p[j] if free[j] else 0.0
@@ -1125,17 +1127,23 @@ cdef bint _refined_on_piece(const Columns* A, const double[::1] q, const double[
         _times(A, x, -1.0, g)
         if not _converged(A, x, g, xmax, tol, row_sum, abs_b, floor, abs_ax, residual):
             continue
-        scale = 1.0
+        # ``_active_set._polish``'s tests: against the terms' size where it
+        # is below 1, not 1 (which passed every piece of a problem whose
+        # objective is 1e-9: a review's, a fixed multiplier of the wrong
+        # sign, x 0.3 from the minimiser, reported optimal).
+        scale = 0.0
+        for j in range(n):
+            scale = _larger(scale, _larger(fabs(p[j] * x[j]), _larger(fabs(q[j]), fabs(c[j] - q[j]))))
+        unit = _smaller(1.0, scale)
         worst = 0.0
         for j in range(n):
             grad = p[j] * x[j] + c[j]
-            scale = _larger(scale, _larger(fabs(p[j] * x[j]), _larger(fabs(q[j]), fabs(c[j] - q[j]))))
             if free[j]:
                 worst = _larger(worst, fabs(grad))
             elif lb[j] != ub[j]:
                 # Fixed at lb needs grad >= 0, at ub grad <= 0.
                 if (x[j] == lb[j] and grad < 0.0) or (x[j] == ub[j] and grad > 0.0):
-                    if fabs(grad) > 1e-9 * (fabs(c[j]) + 1.0):
+                    if fabs(grad) > 1e-9 * (fabs(c[j]) + unit):
                         return False
         return worst <= 1e-9 * scale
     return False
@@ -1258,6 +1266,8 @@ def newton_loop(
     # Whether the loop converged by :func:`_refined_on_piece`: the partition
     # is then the piece's (x_F is no longer clip(-c / p)).
     cdef bint on_piece = False
+    # Whether L is the factor of S itself (not of S + mu I).
+    cdef bint plain = False
     # The smallest proximal weight of the current proximal episode, which a
     # handoff passes on: a retry's larger weight (below) is the kernel's
     # safeguard, in force until solved subproblems bring it down again.
@@ -1344,7 +1354,8 @@ def newton_loop(
         k = 1
         # The first step: the seeded partition's KKT point (regularised when
         # its S is singular, like _active_set's first step).
-        if _factor(S, L, n_free) != 0:
+        plain = _factor(S, L, n_free) == 0
+        if not plain:
             singular = True
             _factor_shifted(S, L, prox_start * _scale_of(S))
         _solve(L, g, step)
@@ -1484,6 +1495,7 @@ def newton_loop(
                 mu = _smaller(prox_retry * mu, prox_start * _scale_of(S))
                 memcpy(&c[0], &c0[0], n * sizeof(double))
                 _factor_shifted(S, L, mu)
+                plain = False
                 _solve(L, asc, step)
                 if not _dot(step, asc) > 0.0:
                     stop = 5
@@ -1509,8 +1521,10 @@ def newton_loop(
             if changed == 0 and unit and not prox:
                 # Newton's full step is exact on one quadratic piece: what is
                 # left is rounding, which a refinement with x_F apart from y
-                # removes; else it is the globalised iteration's business.
-                if _refined_on_piece(A, q, p, inv_p, lb, ub, b, free, L, y_new, c, x, g,
+                # removes (through S's own factor, not a shifted one: the
+                # first step's on a singular S); else it is the globalised
+                # iteration's business.
+                if plain and _refined_on_piece(A, q, p, inv_p, lb, ub, b, free, L, y_new, c, x, g,
                                      scratch, w, asc, step, tol, row_sum, abs_b, floor,
                                      abs_ax, &residual):
                     converged = on_piece = True
@@ -1566,7 +1580,8 @@ def newton_loop(
                     updates = 0
                     mass = 0.0
                 memcpy(&free[0], &new_free[0], n * sizeof(unsigned char))
-            if _factor(S, L, n_free) == 0:
+            plain = _factor(S, L, n_free) == 0
+            if plain:
                 if prox:
                     # A nonsingular piece: plain Newton again, on d itself.
                     obj += _penalty(y, anchor, mu)

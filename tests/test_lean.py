@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import qpsolvers
 from hypothesis import example, given
 from hypothesis import strategies as st
 from problems import qpsolvers_kkt_rel, random_problem, solve
@@ -161,6 +162,41 @@ def test_compressed_columns_at_capacity(delta, monkeypatch):
     assert compressed.found and dense.found
     assert qpsolvers_kkt_rel(compressed) <= 1e-12 and qpsolvers_kkt_rel(dense) <= 1e-12
     np.testing.assert_allclose(compressed.x, dense.x, rtol=0, atol=1e-9)
+
+
+def _review_problem(seed: int, scale: float):
+    """A review's random problem (diagonal P, sparse A, a box), its objective times ``scale``."""
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 80)), int(rng.integers(1, 200))
+    density = rng.choice([0.02, 0.05, 0.1, 0.3, 0.6])
+    A = rng.standard_normal((m, n)) * (rng.random((m, n)) < density)
+    kind = rng.integers(0, 8)
+    assert kind in (0, 4, 7)  # the review's other variants change A or the bounds
+    p = 10.0 ** rng.uniform(-3, 3, n) if kind != 4 else 10.0 ** rng.uniform(-8, 8, n)
+    q = rng.standard_normal(n) * 10
+    lb, ub = -rng.random(n), rng.random(n)
+    b = A @ np.clip(rng.standard_normal(n), np.maximum(lb, -1), np.minimum(ub, 1))
+    if kind == 7:  # rows moved off the box's image, feasible or not
+        b = b + rng.standard_normal(m) * 0.5
+    return qpsolvers.Problem(np.diag(p * scale), q * scale, A=A, b=b, lb=lb, ub=ub)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_tiny_objective_keeps_its_minimiser(compiled, monkeypatch):
+    # A review's problem (45 x 161) with P and q times 1e-9: the same
+    # minimiser. The last piece's refinement (the kernel's, and the numpy
+    # polish) tested the fixed multipliers' signs against |c_j| + 1 and
+    # stationarity against max(1, terms): absolute once the objective is
+    # below 1, so a piece with a multiplier of the wrong sign (x at ub,
+    # z_box < 0) passed, x 0.3 from the minimiser, reported optimal.
+    if not compiled:
+        monkeypatch.setattr(_newton, "_lean", None)
+    one, tiny = (solve(_review_problem(76, scale)) for scale in (1.0, 1e-9))
+    assert one.found and tiny.found
+    np.testing.assert_allclose(tiny.x, one.x, rtol=0, atol=1e-9)
+    lb, ub = tiny.problem.lb, tiny.problem.ub
+    assert np.all(tiny.x[tiny.z_box < 0] == lb[tiny.z_box < 0])
+    assert np.all(tiny.x[tiny.z_box > 0] == ub[tiny.z_box > 0])
 
 
 def test_kernel_products_in_many_column_blocks(monkeypatch):
