@@ -23,6 +23,8 @@ so the combination keeps the guarantees of the globalised iteration.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,7 +205,42 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
     return Handoff(y, steps, safeguards, mu, anchor, stop, retries)
 
 
+# The last sparse-factor analysis and its pattern, for solvers of sequences
+# (``reused_analysis``); unset for a single solve.
+_LAST_ANALYSIS: contextvars.ContextVar = contextvars.ContextVar("last_analysis")
+
+
+@contextlib.contextmanager
+def reused_analysis(holder: list):
+    """Solves inside reuse the sparse factor's analysis of the last one with the same pattern.
+
+    ``holder`` is a one-item list the caller keeps across solves (its item
+    ``(m, start, index, analysis)`` or None): a motion's frames have the pattern
+    of their moment arms, and the analysis is a fifth of a warm full-body
+    frame (71 rows). The analysis depends on the pattern alone, so the
+    answers are the same bits.
+    """
+    token = _LAST_ANALYSIS.set(holder)
+    try:
+        yield
+    finally:
+        _LAST_ANALYSIS.reset(token)
+
+
 def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
+    holder = _LAST_ANALYSIS.get(None)
+    if holder is not None and holder[0] is not None:
+        last_m, last_start, last_index, analysis = holder[0]
+        same = last_m == m and np.array_equal(start, last_start)
+        if same and np.array_equal(index, last_index):
+            return analysis
+    analysis = _analysed_factor(start, index, m)
+    if holder is not None:
+        holder[0] = (m, start, index, analysis)
+    return analysis
+
+
+def _analysed_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
     """The kernel's analysis for a sparse Cholesky of S, or () (dense).
 
     Where A is stored compressed (``start`` not empty) with at least

@@ -7,7 +7,8 @@ takes a single Newton step (``extras["iterations"]`` 0). The object also
 keeps the analysis of the last P it validated, so the O(n^2) scan of a dense
 P is paid once per motion, not once per frame, as long as the frames share
 the same P object and have no G (a new P object is validated again; do not
-modify P in place between frames).
+modify P in place between frames), and the compiled kernel's analysis of
+the sparse Cholesky factor of S for the last pattern of A.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import qpsolvers
 
 from ._box import Partition
+from ._newton import reused_analysis
 from .partition_ import solve_with_curvature
 
 
@@ -46,6 +48,8 @@ class PartitionSolver:
         self._P = None
         self._curvature: tuple | None = None
         self._fixed: tuple = (None, None)
+        # The compiled kernel's analysis of the last sparse factor of S.
+        self._analysis: list = [None]
 
     def reset(self) -> None:
         """Forget the last active set (the next solve is cold)."""
@@ -70,15 +74,16 @@ class PartitionSolver:
             # With G the set, not the masks, seeds the solve; the masks' bounds
             # are checked against this frame's in solve_with_curvature.
             active_set = _within(active_set, problem)
-        solution, self._curvature = solve_with_curvature(
-            problem,
-            None,
-            self.verbose,
-            self._curvature,
-            fixed,
-            active_set=active_set,
-            **self.settings,
-        )
+        with reused_analysis(self._analysis):
+            solution, self._curvature = solve_with_curvature(
+                problem,
+                None,
+                self.verbose,
+                self._curvature,
+                fixed,
+                active_set=active_set,
+                **self.settings,
+            )
         if solution.found:
             self.active_set = solution.extras["active_set"]
             # Turning the active set's index lists back into masks took 30 us

@@ -1,11 +1,14 @@
 """PartitionSolver: warm-started frame sequences give the cold answers."""
 
+import contextlib
+
 import numpy as np
 import pytest
 import qpsolvers
 from problems import kkt_rel
 
-from comparisons.bench import motion
+from comparisons.bench import motion, motion_at_capacity
+from qpsolvers_partition import _newton, sequence
 from qpsolvers_partition.sequence import PartitionSolver
 
 
@@ -132,3 +135,27 @@ def test_verbose_is_a_setting_like_any_other(capsys):
     solver = PartitionSolver(verbose=True)
     assert solver.solve(first).found and solver.solve(second).found
     assert "partition it" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not _newton.COMPILED, reason="the compiled kernel is not built")
+def test_frames_of_one_pattern_share_the_sparse_factor_analysis(monkeypatch):
+    # A maximal effort of the full body (71 x 416: S factored sparse): S's
+    # pattern analysed once for the frames whose A has one pattern, to the
+    # same bits as analysing every frame afresh.
+    frames = motion_at_capacity(12)
+    if frames is None:
+        pytest.skip("no bundled full-body pose")
+    analysed = []
+    original = _newton._analysed_factor
+    monkeypatch.setattr(_newton, "_analysed_factor", lambda *a: analysed.append(1) or original(*a))
+    solver = PartitionSolver()
+    shared = [solver.solve(frame).x for frame in frames]
+    patterns = {(frame.A != 0).tobytes() for frame in frames}
+    assert len(analysed) == len(patterns) < len(frames)
+    monkeypatch.setattr(sequence, "reused_analysis", lambda holder: contextlib.nullcontext())
+    analysed.clear()
+    solver = PartitionSolver()
+    fresh = [solver.solve(frame).x for frame in frames]
+    assert len(analysed) == len(frames)
+    for one, two in zip(shared, fresh, strict=True):
+        assert np.array_equal(one, two)
