@@ -23,7 +23,6 @@ so the combination keeps the guarantees of the globalised iteration.
 
 from __future__ import annotations
 
-import contextlib
 import contextvars
 from dataclasses import dataclass
 
@@ -205,30 +204,19 @@ def compiled_steps(qp, tol: float, eps_abs: float, seed, max_steps: int, exact: 
     return Handoff(y, steps, safeguards, mu, anchor, stop, retries)
 
 
-# The last sparse-factor analysis and its pattern, for solvers of sequences
-# (``reused_analysis``); unset for a single solve.
-_LAST_ANALYSIS: contextvars.ContextVar = contextvars.ContextVar("last_analysis")
-
-
-@contextlib.contextmanager
-def reused_analysis(holder: list):
-    """Solves inside reuse the sparse factor's analysis of the last one with the same pattern.
-
-    ``holder`` is a one-item list the caller keeps across solves (its item
-    ``(m, start, index, analysis)`` or None): a motion's frames have the pattern
-    of their moment arms, and the analysis is a fifth of a warm full-body
-    frame (71 rows). The analysis depends on the pattern alone, so the
-    answers are the same bits.
-    """
-    token = _LAST_ANALYSIS.set(holder)
-    try:
-        yield
-    finally:
-        _LAST_ANALYSIS.reset(token)
+# The last sparse-factor analysis and its pattern, kept across the solves of
+# a sequence (``sequence.PartitionSolver`` sets it for its solves; unset for
+# a single solve): a one-item list, its item ``(m, start, index, analysis)``
+# or None. A motion's frames have the pattern of their moment arms, and the
+# analysis is a fifth of a warm full-body frame (71 rows); it depends on the
+# pattern alone, so the answers are the same bits.
+LAST_ANALYSIS: contextvars.ContextVar = contextvars.ContextVar("last_analysis")
 
 
 def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
-    holder = _LAST_ANALYSIS.get(None)
+    if not _factored_sparse(start, m):
+        return ()
+    holder = LAST_ANALYSIS.get(None)
     if holder is not None and holder[0] is not None:
         last_m, last_start, last_index, analysis = holder[0]
         same = last_m == m and np.array_equal(start, last_start)
@@ -238,6 +226,14 @@ def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
     if holder is not None:
         holder[0] = (m, start, index, analysis)
     return analysis
+
+
+def _factored_sparse(start: np.ndarray, m: int) -> bool:
+    """Whether S may be factored sparse: A compressed, at least ``SPARSE_FACTOR_ROWS`` rows."""
+    # The kernel's offsets into S are C ints: m^2 below 2^31 (S itself, m^2
+    # doubles, would then be 16 GB).
+    sized = SPARSE_FACTOR_ROWS <= m < 46341
+    return start.size > 0 and sized and approximate_minimum_degree is not None
 
 
 def _analysed_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
@@ -250,11 +246,6 @@ def _analysed_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
     unblocked Cholesky there took half of each step. The order and L's
     pattern are those of every column free, which hold any free set's.
     """
-    # The kernel's offsets into S are C ints: m^2 below 2^31 (S itself, m^2
-    # doubles, would then be 16 GB).
-    sized = SPARSE_FACTOR_ROWS <= m < 46341
-    if start.size == 0 or not sized or approximate_minimum_degree is None:
-        return ()
     indptr, indices = _lean.schur_pattern(start, index, m)
     analysis = _lean.cholesky_pattern(indptr, indices, approximate_minimum_degree(indptr, indices))
     if analysis[4][-1] > SPARSE_FACTOR_FILL * (m * (m + 1) // 2):

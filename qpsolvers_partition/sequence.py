@@ -17,7 +17,7 @@ import numpy as np
 import qpsolvers
 
 from ._box import Partition
-from ._newton import reused_analysis
+from ._newton import LAST_ANALYSIS
 from .partition_ import solve_with_curvature
 
 
@@ -74,7 +74,8 @@ class PartitionSolver:
             # With G the set, not the masks, seeds the solve; the masks' bounds
             # are checked against this frame's in solve_with_curvature.
             active_set = _within(active_set, problem)
-        with reused_analysis(self._analysis):
+        token = LAST_ANALYSIS.set(self._analysis)
+        try:
             solution, self._curvature = solve_with_curvature(
                 problem,
                 None,
@@ -84,6 +85,8 @@ class PartitionSolver:
                 active_set=active_set,
                 **self.settings,
             )
+        finally:
+            LAST_ANALYSIS.reset(token)
         if solution.found:
             self.active_set = solution.extras["active_set"]
             # Turning the active set's index lists back into masks took 30 us

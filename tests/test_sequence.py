@@ -1,14 +1,12 @@
 """PartitionSolver: warm-started frame sequences give the cold answers."""
 
-import contextlib
-
 import numpy as np
 import pytest
 import qpsolvers
 from problems import kkt_rel
 
 from comparisons.bench import motion, motion_at_capacity
-from qpsolvers_partition import _newton, sequence
+from qpsolvers_partition import _newton
 from qpsolvers_partition.sequence import PartitionSolver
 
 
@@ -152,10 +150,12 @@ def test_frames_of_one_pattern_share_the_sparse_factor_analysis(monkeypatch):
     shared = [solver.solve(frame).x for frame in frames]
     patterns = {(frame.A != 0).tobytes() for frame in frames}
     assert len(analysed) == len(patterns) < len(frames)
-    monkeypatch.setattr(sequence, "reused_analysis", lambda holder: contextlib.nullcontext())
     analysed.clear()
     solver = PartitionSolver()
-    fresh = [solver.solve(frame).x for frame in frames]
+    fresh = []
+    for frame in frames:
+        solver._analysis[0] = None  # forget it: each frame analysed afresh
+        fresh.append(solver.solve(frame).x)
     assert len(analysed) == len(frames)
     for one, two in zip(shared, fresh, strict=True):
         assert np.array_equal(one, two)
