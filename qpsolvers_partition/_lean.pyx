@@ -397,6 +397,27 @@ cdef int _sparse_cholesky(const Factor* F, double[:, ::1] S, double mu,
     return 0
 
 
+cdef int _factor_into(double[:, ::1] S, const Factor* F, double mu, double* low) noexcept nogil:
+    """Cholesky of S + mu I into F, dense or sparse; nonzero if not definite.
+
+    ``low``: the smallest pivot L_kk.
+    """
+    cdef int m = <int>S.shape[0], i
+    cdef double* L = F.dense
+    if L == NULL:
+        return _sparse_cholesky(F, S, mu, low)
+    memcpy(L, &S[0, 0], m * m * sizeof(double))
+    if mu != 0.0:
+        for i in range(m):
+            L[i * m + i] += mu
+    if _cholesky(L, m) != 0:
+        return 1
+    low[0] = L[0]
+    for i in range(m):
+        low[0] = _smaller(low[0], L[i * m + i])
+    return 0
+
+
 cdef int _factor(double[:, ::1] S, const Factor* F, int n_free) noexcept nogil:
     """Cholesky of S into F; 1 when S is numerically singular (A_F lost rank).
 
@@ -407,7 +428,6 @@ cdef int _factor(double[:, ::1] S, const Factor* F, int n_free) noexcept nogil:
     """
     cdef int m = <int>S.shape[0], i
     cdef double top = _top(S), low
-    cdef double* L = F.dense
     if n_free < m or not top > 0.0:
         return 1
     for i in range(m):
@@ -417,17 +437,8 @@ cdef int _factor(double[:, ::1] S, const Factor* F, int n_free) noexcept nogil:
         # 747 Cholesky factorisations undone, the same steps and answers.
         if not S[i, i] > RANK_TOL * top:
             return 1
-    if F.dense == NULL:
-        if _sparse_cholesky(F, S, 0.0, &low) != 0:
-            return 1
-    else:
-        memcpy(L, &S[0, 0], m * m * sizeof(double))
-        if _cholesky(L, m) != 0:
-            return 1
-        low = L[0]
-        for i in range(m):
-            if L[i * m + i] < low:
-                low = L[i * m + i]
+    if _factor_into(S, F, 0.0, &low) != 0:
+        return 1
     if low * low <= RANK_TOL * top:
         return 1
     return 0
@@ -453,24 +464,14 @@ cdef double _factor_shifted(double[:, ::1] S, const Factor* F, double mu) noexce
 
     ``_kkt.factor_shifted``; returns the shift used.
     """
-    cdef int m = <int>S.shape[0], i
     cdef double top = _top(S), low
-    cdef double* L = F.dense
     if not top > 0.0:
         top = 2.2250738585072014e-308
     if mu < RANK_TOL * top:
         mu = RANK_TOL * top
-    while True:
-        if F.dense == NULL:
-            if _sparse_cholesky(F, S, mu, &low) == 0:
-                return mu
-        else:
-            memcpy(L, &S[0, 0], m * m * sizeof(double))
-            for i in range(m):
-                L[i * m + i] += mu
-            if _cholesky(L, m) == 0:
-                return mu
+    while _factor_into(S, F, mu, &low) != 0:
         mu *= 10.0
+    return mu
 
 
 cdef void _solve(const Factor* F, double[::1] g, double[::1] step) noexcept nogil:
@@ -900,6 +901,18 @@ cdef double _slope_at(const double[::1] c0, const double[::1] w, const double[::
     return s
 
 
+cdef inline void _free_interval(const double[::1] c0, const double[::1] w,
+                                const double[::1] p, const double[::1] lb,
+                                const double[::1] ub, Py_ssize_t j, double* start,
+                                double* end) noexcept nogil:
+    """The t between which x_j(t) = clip(-(c0_j + t w_j) / p_j) is free (w_j not 0)."""
+    # One division a variable, not two (a third of the search's time).
+    cdef double inv_w = -1.0 / w[j]
+    cdef double a = (c0[j] + lb[j] * p[j]) * inv_w, z = (c0[j] + ub[j] * p[j]) * inv_w
+    start[0] = _smaller(a, z)
+    end[0] = _larger(a, z)
+
+
 cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const double[::1] p,
                                const double[::1] inv_p, const double[::1] lb,
                                const double[::1] ub, double db, double mu, double r, double dd,
@@ -911,7 +924,7 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
     holds 2n. -1 when rounding contradicts the bracket.
     """
     cdef Py_ssize_t n = c0.shape[0], j, e, count = 0
-    cdef double a, z, start, end, kink, left, right, value, nxt, t, inv_w
+    cdef double start, end, kink, left, right, value, nxt, t
     # The rate on the first piece, from the variables free just past lo.
     cdef double rate = -mu * dd
     for j in range(n):
@@ -922,12 +935,7 @@ cdef double _maximiser_on_line(const double[::1] c0, const double[::1] w, const 
         # moves by nothing along the line: no events, as for w = 0.
         if fabs(w[j]) < DBL_MIN or lb[j] == ub[j]:
             continue
-        # One division a variable, not two (a third of the search's time).
-        inv_w = -1.0 / w[j]
-        a = (c0[j] + lb[j] * p[j]) * inv_w
-        z = (c0[j] + ub[j] * p[j]) * inv_w
-        start = _smaller(a, z)
-        end = _larger(a, z)
+        _free_interval(c0, w, p, lb, ub, j, &start, &end)
         kink = w[j] * w[j] * inv_p[j]
         if start <= lo < end:
             rate -= kink
@@ -968,14 +976,12 @@ cdef double _rate_at(const double[::1] c0, const double[::1] w, const double[::1
                      double t, double mu, double dd) noexcept nogil:
     """The slope's derivative at t: minus w_j^2 / p_j over the variables free there, minus mu s's."""
     cdef Py_ssize_t j
-    cdef double rate = -mu * dd, a, z, inv_w
+    cdef double rate = -mu * dd, start, end
     for j in range(c0.shape[0]):
         if fabs(w[j]) < DBL_MIN:
             continue
-        inv_w = -1.0 / w[j]
-        a = (c0[j] + lb[j] * p[j]) * inv_w
-        z = (c0[j] + ub[j] * p[j]) * inv_w
-        if _smaller(a, z) < t < _larger(a, z):
+        _free_interval(c0, w, p, lb, ub, j, &start, &end)
+        if start < t < end:
             rate -= w[j] * w[j] * inv_p[j]
     return rate
 
@@ -1231,8 +1237,8 @@ def newton_loop(
     ``As``, ``col_start``, ``col_index``, ``col_value`` and ``rows`` are
     what :func:`prepare` returns; ``pattern`` what
     :func:`cholesky_pattern` returns for the pattern of A A' (S is then
-    factored sparse), or () (dense); ``eps_abs`` is the absolute tolerance of the
-    caller's rows. Past ``deadline`` (a ``time.perf_counter`` value;
+    factored sparse), or () (dense); ``eps_abs`` is the absolute tolerance
+    of the caller's rows. Past ``deadline`` (a ``time.perf_counter`` value;
     infinite: none), checked after each step's convergence test, the loop
     stops. A must have rows (m > 0: LAPACK's
     leading dimensions are m); ``_newton.compiled`` sees to it.
@@ -1524,9 +1530,9 @@ def newton_loop(
                 # removes (through S's own factor, not a shifted one: the
                 # first step's on a singular S); else it is the globalised
                 # iteration's business.
-                if plain and _refined_on_piece(A, q, p, inv_p, lb, ub, b, free, L, y_new, c, x, g,
-                                     scratch, w, asc, step, tol, row_sum, abs_b, floor,
-                                     abs_ax, &residual):
+                if plain and _refined_on_piece(A, q, p, inv_p, lb, ub, b, free, L, y_new, c,
+                                               x, g, scratch, w, asc, step, tol, row_sum,
+                                               abs_b, floor, abs_ax, &residual):
                     converged = on_piece = True
                     break
                 stop = 3

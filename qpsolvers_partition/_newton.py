@@ -214,6 +214,16 @@ LAST_ANALYSIS: contextvars.ContextVar = contextvars.ContextVar("last_analysis")
 
 
 def _sparse_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
+    """The kernel's analysis for a sparse Cholesky of S, or () (dense).
+
+    Where A is stored compressed (``start`` not empty) with at least
+    ``SPARSE_FACTOR_ROWS`` rows, S = A_F D A_F' is sparse too: MyoSuite's
+    full body (71 rows) has 1249 of its 5041 entries, and in an approximate
+    minimum degree order its L 660 of the 2556 of a dense one. The dense
+    unblocked Cholesky there took half of each step. The order and L's
+    pattern are those of every column free, which hold any free set's; the
+    last analysis is reused where ``LAST_ANALYSIS`` holds one of this pattern.
+    """
     if not _factored_sparse(start, m):
         return ()
     holder = LAST_ANALYSIS.get(None)
@@ -237,15 +247,7 @@ def _factored_sparse(start: np.ndarray, m: int) -> bool:
 
 
 def _analysed_factor(start: np.ndarray, index: np.ndarray, m: int) -> tuple:
-    """The kernel's analysis for a sparse Cholesky of S, or () (dense).
-
-    Where A is stored compressed (``start`` not empty) with at least
-    ``SPARSE_FACTOR_ROWS`` rows, S = A_F D A_F' is sparse too: MyoSuite's
-    full body (71 rows) has 1249 of its 5041 entries, and in an approximate
-    minimum degree order its L 660 of the 2556 of a dense one. The dense
-    unblocked Cholesky there took half of each step. The order and L's
-    pattern are those of every column free, which hold any free set's.
-    """
+    """The analysis of :func:`_sparse_factor`, made afresh, or () where L fills too much."""
     indptr, indices = _lean.schur_pattern(start, index, m)
     analysis = _lean.cholesky_pattern(indptr, indices, approximate_minimum_degree(indptr, indices))
     if analysis[4][-1] > SPARSE_FACTOR_FILL * (m * (m + 1) // 2):
