@@ -38,6 +38,7 @@ returns None and the caller's iteration runs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import scipy.sparse as spa
@@ -52,6 +53,7 @@ from ._kkt import cholesky, cholesky_solve, clip_to_box
 from ._polish import _free_slacks, candidate_partitions, refine_on_partition, solve_on_partition
 from ._proximal import _farkas, recession_direction
 from ._residuals import partition_residual
+from ._sparse_products import times
 from ._validation import DENSE_MAX, densified
 
 try:
@@ -114,6 +116,20 @@ class _Scaled:
     E: np.ndarray
     #: P = 0 (an LP): the primal and dual steps may differ in length.
     linear: bool = False
+
+    # Each step takes a dozen products with P, A and A': closures without
+    # scipy.sparse's dispatch (``_sparse_products``), the same bits.
+    @functools.cached_property
+    def times_P(self):
+        return times(self.P)
+
+    @functools.cached_property
+    def times_A(self):
+        return times(self.A)
+
+    @functools.cached_property
+    def times_AT(self):
+        return times(self.AT)
 
     @property
     def bounds(self) -> int:
@@ -388,9 +404,9 @@ class _Residuals:
 
 
 def _residuals(s: _Scaled, p: _Point) -> _Residuals:
-    Px, ATy = s.P @ p.x, s.AT @ p.y
+    Px, ATy = s.times_P(p.x), s.times_AT(p.y)
     rd = Px + s.q + ATy - p.zl + p.zu
-    rp = s.A @ p.x - s.b
+    rp = s.times_A(p.x) - s.b
     rl = np.where(s.L, p.x - p.sl - s.lb, 0.0)
     ru = np.where(s.U, p.x + p.su - s.ub, 0.0)
     mu = float(p.sl @ p.zl + p.su @ p.zu) / s.bounds
@@ -415,8 +431,8 @@ def _refined_solver(s: _Scaled, system, weights: np.ndarray):
         sol = system.solve(np.concatenate([top, bottom]))
         for _ in range(REFINEMENT_STEPS):
             dx, dy = sol[:n], sol[n:]
-            r_top = top - (s.P @ dx + weights * dx + s.AT @ dy)
-            r_bottom = bottom - s.A @ dx
+            r_top = top - (s.times_P(dx) + weights * dx + s.times_AT(dy))
+            r_bottom = bottom - s.times_A(dx)
             sol = sol + system.solve(np.concatenate([r_top, r_bottom]))
         return sol[:n], sol[n:]
 
@@ -439,7 +455,7 @@ def _start(s: _Scaled, system, reg: float) -> _Point | None:
     sl = np.where(L, x - s.lb, 0.0)
     su = np.where(U, s.ub - x, 0.0)
     # Multipliers from the dual residual, split between the two sides of a box.
-    r = s.P @ x + s.q + s.AT @ y
+    r = s.times_P(x) + s.q + s.times_AT(y)
     zl = np.where(L, np.where(U, np.maximum(r, 0.0), r), 0.0)
     zu = np.where(U, np.where(L, np.maximum(-r, 0.0), -r), 0.0)
     slacks = np.concatenate([sl[L], su[U]])

@@ -30,6 +30,7 @@ from scipy.linalg import lapack
 
 from ._alm_system import NewtonSystem, outer_indices
 from ._kkt import SPARSE_MIN_ROWS, cholesky, cholesky_solve, weighted_gram
+from ._sparse_products import times, times_transpose
 from ._sparse_schur import SparseGramPlan, SparseReducedSystem, ldl, sparse_gram, sparse_gram_plan
 
 # Largest number of variables without a slack whose (dense) M is factored:
@@ -48,6 +49,7 @@ class SchurNewton:
 
     def __init__(self, p: np.ndarray, A):
         self.p, self.A = p, A
+        self._times, self._times_T = times(A), times_transpose(A)
         self._inverse: np.ndarray | None = None
         self._factor = None
 
@@ -69,8 +71,8 @@ class SchurNewton:
         n = self.p.shape[0]
         top, bottom = rhs[:n], rhs[n:]
         scaled = self._inverse * top
-        y = self._solve_S(self.A @ scaled - bottom) if bottom.size else bottom
-        x = scaled - self._inverse * (self.A.T @ y)
+        y = self._solve_S(self._times(scaled) - bottom) if bottom.size else bottom
+        x = scaled - self._inverse * self._times_T(y)
         return np.concatenate([x, y])
 
     def _factor_S(self, inverse: np.ndarray, c: np.ndarray):
@@ -128,6 +130,8 @@ class SlackSchurNewton:
         self.A_RX, self.A_EX = A_X[self.R], A_X[self.E]
         if dense_A:
             self.A_RX, self.A_EX = self.A_RX.toarray(), self.A_EX.toarray()
+        self._RX, self._RX_T = times(self.A_RX), times_transpose(self.A_RX)
+        self._EX, self._EX_T = times(self.A_EX), times_transpose(self.A_EX)
         self.P_XX = P[self.X][:, self.X].toarray()
         self._state: tuple | None = None
 
@@ -165,15 +169,15 @@ class SlackSchurNewton:
             self.row, weights=self.a * t[self.slack] / h_slack, minlength=self.m
         )
         scaled = folded[R] / d[R]
-        top = t[X] + self.A_RX.T @ scaled
+        top = t[X] + self._RX_T(scaled)
         y = np.empty(self.m)
         if E.size:
             Minv_top = _solve_or_empty(M_factor, top)
-            y[E] = cholesky_solve(E_factor, self.A_EX @ Minv_top - u[E])
-            top = top - self.A_EX.T @ y[E]
+            y[E] = cholesky_solve(E_factor, self._EX(Minv_top) - u[E])
+            top = top - self._EX_T(y[E])
         x = np.empty(n)
         x[X] = _solve_or_empty(M_factor, top)
-        y[R] = (self.A_RX @ x[X]) / d[R] - scaled
+        y[R] = self._RX(x[X]) / d[R] - scaled
         x[self.slack] = (t[self.slack] - self.a * y[self.row]) / h_slack
         return np.concatenate([x, y])
 

@@ -25,6 +25,7 @@ from ._kkt import (
     solve_augmented,
     weighted_gram,
 )
+from ._sparse_products import times, times_transpose
 from ._validation import SINGULAR_TOL, BoxQP
 
 # Residual of a row, relative to the largest row term, that rounding explains.
@@ -100,20 +101,23 @@ class _PartitionMatrix:
 
     def __init__(self, diag, P, A, index: np.ndarray, n: int):
         self.diag, self.P, self.A, self.index, self.n = diag, P, A, index, n
+        # A refinement takes a few products a step: closures without scipy's dispatch.
+        self._P = None if P is None else times(P)
+        self._A, self._A_T = times(A), times_transpose(A)
 
     def _curvature(self, v: np.ndarray) -> np.ndarray:
-        return self.diag * v if self.diag is not None else self.P @ v
+        return self.diag * v if self.diag is not None else self._P(v)
 
     def right_hand_side(self, q, b, x_fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(-q_F - P_FB x_B, b - A_B x_B), x_fixed being x_B beside zeros."""
-        return (-q - self._curvature(x_fixed))[self.index], b - self.A @ x_fixed
+        return (-q - self._curvature(x_fixed))[self.index], b - self._A(x_fixed)
 
     def __matmul__(self, s: np.ndarray) -> np.ndarray:
         k = self.index.size
         v = np.zeros(self.n)
         v[self.index] = s[:k]
-        top = (self._curvature(v) + self.A.T @ s[k:])[self.index]
-        return np.concatenate([top, self.A @ v])
+        top = (self._curvature(v) + self._A_T(s[k:]))[self.index]
+        return np.concatenate([top, self._A(v)])
 
     def absolute(self) -> _PartitionMatrix:
         diag = None if self.diag is None else np.abs(self.diag)

@@ -6,6 +6,7 @@ import numpy as np
 
 from ._box import Partition
 from ._newton import _lean  # the compiled kernel, or None where it is not built
+from ._sparse_products import times_transpose
 from ._validation import BoxQP
 
 
@@ -22,7 +23,7 @@ def kkt_point(
     """
     if products is None:
         A, absA = qp.A, qp.abs_A
-        products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
+        products = (A @ x - qp.b, absA @ np.abs(x), times_transpose(A)(y))
     z_box, terms = _point_terms(qp, x, y, fixed, products)
     return z_box, _residuals_of(terms)
 
@@ -76,7 +77,7 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     residual relative to its own terms (``row_residual``).
     """
     A, absA = qp.A, qp.abs_A
-    products = (A @ x - qp.b, absA @ np.abs(x), A.T @ y)
+    products = (A @ x - qp.b, absA @ np.abs(x), times_transpose(A)(y))
     z_box, terms = _point_terms(qp, x, y, ~part.free, products)
     kkt = _residuals_of(terms)
     # The terms' dual scale, max(1, |Px|, |q|, |A'y|, |z_box|), is the sign test's.

@@ -27,6 +27,7 @@ from qpsolvers import ProblemError
 from scipy.linalg import lapack
 
 from ._box import BoxPoint, DenseCurvature, Partition
+from ._sparse_schur import SparseReducedSystem, SymbolicLDL, _triangle, approximate_minimum_degree
 
 
 @dataclass
@@ -295,13 +296,15 @@ def definite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix
     # (LP-like problems, mostly such rows: QSCSD8 1.2 ms).
     if P is None or (np.diff(P.indptr) == 0).any():
         return None
-    lu = _positive_ldl(P)
-    if lu is None:
+    solve = _positive_ldl(P)
+    if solve is None:
         return None
     n = P.shape[0]
-    inverse = spla.LinearOperator(
-        (n, n), matvec=lu.solve, rmatvec=lambda v: lu.solve(v, trans="T"), dtype=float
-    )
+    # P is symmetric: so is its inverse (the operator passes columns, (n, 1)).
+    def apply(v: np.ndarray) -> np.ndarray:
+        return solve(np.ravel(v))
+
+    inverse = spla.LinearOperator((n, n), matvec=apply, rmatvec=apply, dtype=float)
     anorm = float(abs(P).sum(axis=0).max())
     rcond = 1.0 / (anorm * spla.onenormest(inverse))
     return P if rcond > singular_tol else None
@@ -339,8 +342,26 @@ def _symmetric_part(P, symmetry_tol: float) -> spa.csc_matrix | None:
     return spa.csc_matrix(0.5 * (P + P.T))
 
 
-def _positive_ldl(M: spa.csc_matrix) -> spla.SuperLU | None:
-    """SuperLU's L D L' of M (minimum degree, diagonal pivots) if every pivot is positive."""
+def _positive_ldl(M: spa.csc_matrix):
+    """M^-1 (a function of a vector) when every pivot of M's L D L' is positive, else None.
+
+    The compiled L D L' in an approximate minimum degree order where it is
+    built: SuperLU's multiple minimum degree order cost most of the test,
+    whose only output is a verdict (STCQP1's P, n = 4097: 27 ms of a 75 ms
+    solve, now 7 ms). Else SuperLU's L D L' (diagonal pivots).
+    """
+    if SymbolicLDL is not None:
+        # A definite M has a positive diagonal, which the ordering needs stored.
+        if not (M.diagonal() > 0.0).all():
+            return None
+        order = approximate_minimum_degree(M.indptr, M.indices)
+        upper = _triangle(M, order)
+        factor = SymbolicLDL(upper.indptr, upper.indices).factor(
+            upper.indptr, upper.indices, upper.data
+        )
+        if factor is None or not factor.smallest > 0.0:
+            return None
+        return SparseReducedSystem(factor, order).newton_step
     try:
         lu = spla.splu(
             M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
@@ -349,4 +370,4 @@ def _positive_ldl(M: spa.csc_matrix) -> spla.SuperLU | None:
         return None
     if not np.array_equal(lu.perm_r, lu.perm_c) or not (lu.U.diagonal() > 0.0).all():
         return None
-    return lu
+    return lu.solve
