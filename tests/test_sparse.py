@@ -860,3 +860,59 @@ def test_a_drift_at_one_shift_leaves_the_smaller_shifts_to_try():
     terms = np.concatenate([np.abs(h * x_F) + abs(A).T @ np.abs(y_F), abs(A) @ np.abs(x_F)])
     rhs = np.abs(np.concatenate([top, bottom]))
     assert np.abs(residual).max() <= _kkt.REFINE_TOL * max(1.0, (terms + rhs).max())
+
+
+@pytest.mark.parametrize("fmt", ["csr", "csc", "coo", "dense"])
+@pytest.mark.parametrize("index", [np.int32, np.int64])
+def test_products_without_scipys_dispatch_are_its_products_to_the_last_bit(fmt, index):
+    # The closures of _sparse_products call scipy's own loops: the same bits
+    # as M @ x and M.T @ y, for both index widths; COO and dense go through @.
+    from qpsolvers_partition._sparse_products import times, times_transpose
+
+    rng = np.random.default_rng(3)
+    M = spa.random(40, 70, 0.1, format="csr", random_state=4)
+    M.data *= 10.0 ** rng.uniform(-8, 8, M.nnz)
+    M = M.toarray() if fmt == "dense" else M.asformat(fmt)
+    if fmt in ("csr", "csc"):
+        M.indptr, M.indices = M.indptr.astype(index), M.indices.astype(index)
+    x, y = rng.standard_normal(70), rng.standard_normal(40)
+    assert np.array_equal(times(M)(x), M @ x)
+    assert np.array_equal(times_transpose(M)(y), M.T @ y)
+    assert np.array_equal(times(M)(x[::-1][::-1]), M @ x)
+    if fmt in ("csr", "csc"):
+        with pytest.raises(ValueError, match="70 entries"):
+            times(M)(y)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_definiteness_test_gives_the_same_verdicts_by_either_factorisation(
+    compiled, monkeypatch
+):
+    # The compiled L D L' in an AMD order (where built) and SuperLU's: the
+    # same verdict on definite, singular, indefinite and badly conditioned P.
+    from qpsolvers_partition import _sparse_curvature as sc
+    from qpsolvers_partition._validation import SINGULAR_TOL, SYMMETRY_TOL
+
+    if compiled and sc.SymbolicLDL is None:
+        pytest.skip("the compiled kernels are not built")
+    if not compiled:
+        monkeypatch.setattr(sc, "SymbolicLDL", None)
+    n = 500
+    B = spa.random(n, n, 0.01, format="csc", random_state=9)
+    definite = spa.csc_matrix(B @ B.T + spa.eye(n))
+    assert sc.definite_part(definite, SYMMETRY_TOL, SINGULAR_TOL) is not None
+    # A path graph's Laplacian: no empty row, singular (the constant vector).
+    middle = np.r_[1.0, 2.0 * np.ones(n - 2), 1.0]
+    laplacian = spa.diags([-np.ones(n - 1), middle, -np.ones(n - 1)], [-1, 0, 1], format="csc")
+    assert sc.definite_part(laplacian, SYMMETRY_TOL, SINGULAR_TOL) is None
+    # A positive diagonal, and a 2 x 2 block [[1, 2], [2, 1]] with eigenvalue -1.
+    block = spa.csc_matrix(([2.0, 2.0], ([3, 7], [7, 3])), shape=(n, n))
+    indefinite = spa.csc_matrix(spa.eye(n) + block)
+    assert sc.definite_part(indefinite, SYMMETRY_TOL, SINGULAR_TOL) is None
+    assert sc.semidefinite_part(indefinite, SYMMETRY_TOL, SINGULAR_TOL) is None
+    assert sc.semidefinite_part(laplacian, SYMMETRY_TOL, SINGULAR_TOL) is not None
+    # Definite in exact arithmetic, but a reciprocal condition below SINGULAR_TOL.
+    scales = np.ones(n)
+    scales[0] = 1e-20
+    badly = spa.csc_matrix(spa.diags(scales) + 1e-12 * spa.eye(n, k=1) + 1e-12 * spa.eye(n, k=-1))
+    assert sc.definite_part(badly, SYMMETRY_TOL, SINGULAR_TOL) is None
