@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ._box import Partition
@@ -63,10 +65,20 @@ def _residuals_of(terms: tuple) -> dict:
         "primal_residual": primal,
         "dual_residual": dual,
         "duality_gap": gap,
-        "primal_residual_rel": primal / primal_scale,
-        "dual_residual_rel": dual / dual_scale,
-        "duality_gap_rel": gap / gap_scale,
+        "primal_residual_rel": _relative(primal, primal_scale),
+        "dual_residual_rel": _relative(dual, dual_scale),
+        "duality_gap_rel": _relative(gap, gap_scale),
     }
+
+
+def _relative(value: float, scale: float) -> float:
+    """value / scale; infinite where the scale is not positive.
+
+    Scales are at least 1, but the compiled running maxima lose a NaN term
+    (an overflow, b = 1e308) and can end at 0: Python's division then
+    raised ZeroDivisionError out of the solve (a review).
+    """
+    return value / scale if scale > 0.0 else math.inf
 
 
 def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition) -> float:
@@ -81,7 +93,7 @@ def partition_residual(qp: BoxQP, x: np.ndarray, y: np.ndarray, part: Partition)
     z_box, terms = _point_terms(qp, x, y, ~part.free, products)
     kkt = _residuals_of(terms)
     # The terms' dual scale, max(1, |Px|, |q|, |A'y|, |z_box|), is the sign test's.
-    sign = float(np.max(wrong_sign(qp, part, z_box), initial=0.0)) / terms[8]
+    sign = _relative(float(np.max(wrong_sign(qp, part, z_box), initial=0.0)), terms[8])
     return max(
         kkt["primal_residual_rel"],
         kkt["dual_residual_rel"],

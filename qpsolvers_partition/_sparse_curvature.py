@@ -300,6 +300,7 @@ def definite_part(P, symmetry_tol: float, singular_tol: float) -> spa.csc_matrix
     if solve is None:
         return None
     n = P.shape[0]
+
     # P is symmetric: so is its inverse (the operator passes columns, (n, 1)).
     def apply(v: np.ndarray) -> np.ndarray:
         return solve(np.ravel(v))

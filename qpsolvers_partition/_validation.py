@@ -148,15 +148,27 @@ def curved_variables(P) -> np.ndarray:
 
 
 def refuse_complex(v, name: str) -> None:
-    # numpy would drop the imaginary part with only a ComplexWarning. An
-    # array's dtype first: the general test takes 1.5 us, 7 times a frame.
-    if isinstance(v, np.ndarray) or spa.issparse(v):
-        # Every scipy.sparse format has a dtype; not all have .data (DOK).
-        complex_entries = v.dtype.kind == "c"
-    else:
-        complex_entries = np.iscomplexobj(v)
-    if complex_entries:
+    """Refuse what numpy would turn into floats silently or with a numpy error.
+
+    Complex entries (numpy drops the imaginary part with only a warning),
+    strings, dates and times (cast to numbers), masked entries (the mask
+    ignored), and ragged nested lists (numpy's own message, naming no
+    argument). An array's dtype first: the general test takes 1.5 us, 7
+    times a frame.
+    """
+    if not (isinstance(v, np.ndarray) or spa.issparse(v)):
+        try:
+            v = np.asarray(v)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{name} must be a real array: {e}") from None
+    # Every scipy.sparse format has a dtype; not all have .data (DOK).
+    kind = v.dtype.kind
+    if kind == "c":
         raise ValueError(f"{name} must be real, got complex entries")
+    if kind in "USVMm":
+        raise ValueError(f"{name} must be real numbers, got dtype {v.dtype}")
+    if isinstance(v, np.ma.MaskedArray) and np.ma.is_masked(v):
+        raise ValueError(f"{name} has masked entries: pass an array without a mask")
 
 
 def _as_vector(v, name: str, n: int | None) -> np.ndarray:
@@ -412,6 +424,12 @@ def normalize(
         raise ProblemError("G and h must be given together")
     q = _as_vector(q, "q", None)
     n = q.shape[0]
+    if P is None:
+        raise ValueError(f"P must be a matrix of shape ({n}, {n}), got None")
+    shape = np.shape(P) if spa.issparse(P) or isinstance(P, np.ndarray) else None
+    if shape is not None and len(shape) == 2 and shape[0] == shape[1] != n:
+        # n is q's length: a P of another size is more likely q's mistake.
+        raise ValueError(f"q has length {n}, but P has shape {shape}")
     stored = _stored_diagonal(P, n) if curvature is None else None
     if stored is not None:
         refuse_complex(P, "P")

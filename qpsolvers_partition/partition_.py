@@ -136,13 +136,7 @@ def solve_with_curvature(
     """
     build_start = time.perf_counter()
     active_set = settings.pop("active_set", None)
-    unknown = settings.keys() - SETTINGS
-    if unknown:
-        raise ParamError(
-            f"unknown setting(s) {sorted(unknown)} for the partition solver; "
-            f"known settings: {sorted(SETTINGS) + ['active_set']}"
-        )
-    check_settings(settings)
+    validate_settings(settings)
     if settings.get("time_limit", math.inf) is None:
         del settings["time_limit"]  # None: no limit, the default
     qp = normalize(*problem.unpack(), curvature=curvature)
@@ -170,6 +164,17 @@ def solve_with_curvature(
     solution.build_time = solve_start - build_start
     solution.solve_time = time.perf_counter() - solve_start
     return solution, curvature
+
+
+def validate_settings(settings: dict) -> None:
+    """Raise ParamError for an unknown setting (``active_set`` aside) or a bad value, naming it."""
+    unknown = settings.keys() - SETTINGS
+    if unknown:
+        raise ParamError(
+            f"unknown setting(s) {sorted(unknown)} for the partition solver; "
+            f"known settings: {sorted(SETTINGS) + ['active_set']}"
+        )
+    check_settings(settings)
 
 
 def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tuple[Result, dict]:
@@ -257,9 +262,20 @@ def partition_solve_qp(
         The primal solution, or ``None`` when none was found. See
         :func:`partition_solve_problem` for the parameters.
     """
+    # Lists and numbers as arrays: qpsolvers' Problem reads their .ndim.
+    q, h, b, lb, ub = (
+        _vector(v, name) for v, name in ((q, "q"), (h, "h"), (b, "b"), (lb, "lb"), (ub, "ub"))
+    )
     problem = Problem(P, q, G, h, A, b, lb, ub)
     solution = partition_solve_problem(problem, initvals, verbose, **settings)
     return solution.x if solution.found else None
+
+
+def _vector(v, name: str):
+    if v is None or isinstance(v, np.ndarray):
+        return v
+    refuse_complex(v, name)
+    return np.asarray(v, dtype=float)
 
 
 def _solve_definite(qp: BoxQP, options: Settings, seed, interior: bool) -> Result:

@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 import qpsolvers
+from qpsolvers import ParamError, ProblemError
 
 from ._box import Partition
 from ._newton import LAST_ANALYSIS
-from .partition_ import solve_with_curvature
+from .partition_ import solve_with_curvature, validate_settings
 
 
 class PartitionSolver:
@@ -29,8 +30,9 @@ class PartitionSolver:
     warm_start :
         Seed each solve with the active set of the previous solution found.
     settings :
-        Solver settings, as for :func:`partition_solve_problem`; an
-        ``active_set`` among them seeds the first solve.
+        Solver settings, as for :func:`partition_solve_problem` (checked
+        here: ParamError for an unknown one, or ``initvals``, whose place the
+        warm start takes); an ``active_set`` among them seeds the first solve.
 
     Examples
     --------
@@ -43,6 +45,12 @@ class PartitionSolver:
         self.warm_start = warm_start
         self.verbose = bool(settings.pop("verbose", False))
         self.active_set: qpsolvers.ActiveSet | None = settings.pop("active_set", None)
+        if "initvals" in settings:
+            raise ParamError(
+                "PartitionSolver takes no initvals: each frame starts from the last "
+                "solution's active set; seed the first frame with active_set"
+            )
+        validate_settings(settings)  # here, not at the first frame
         self.settings = settings
         self._shape: tuple | None = None
         self._P = None
@@ -57,8 +65,12 @@ class PartitionSolver:
 
     def solve(self, problem: qpsolvers.Problem) -> qpsolvers.Solution:
         """Solve one problem, warm-started from the previous one when shapes match."""
-        shape = tuple(0 if M is None else M.shape[0] for M in (problem.P, problem.A, problem.G))
-        if shape != self._shape:
+        if not isinstance(problem, qpsolvers.Problem):
+            raise ProblemError(
+                f"problem must be a qpsolvers.Problem, got {type(problem).__name__}"
+            )
+        shape = _shape(problem)
+        if shape is None or shape != self._shape:
             if self._shape is not None:  # not the first solve: keep a given active_set
                 self.reset()
             self._shape = shape
@@ -95,6 +107,18 @@ class PartitionSolver:
             z = solution.z_box
             self._fixed = (self.active_set, Partition(z < 0.0, z > 0.0) if z.size else None)
         return solution
+
+
+def _shape(problem: qpsolvers.Problem) -> tuple | None:
+    """(n, rows of A, rows of G), or None where one is not an array (validation names it)."""
+
+    def rows(M) -> int:
+        return 0 if M is None else np.shape(M)[0]
+
+    try:
+        return rows(problem.q), rows(problem.A), rows(problem.G)
+    except (IndexError, TypeError, ValueError):
+        return None
 
 
 def _within(active_set: qpsolvers.ActiveSet, problem: qpsolvers.Problem) -> qpsolvers.ActiveSet:

@@ -159,3 +159,24 @@ def test_frames_of_one_pattern_share_the_sparse_factor_analysis(monkeypatch):
     assert len(analysed) == len(frames)
     for one, two in zip(shared, fresh, strict=True):
         assert np.array_equal(one, two)
+
+
+def test_bad_frames_and_settings_get_named_errors():
+    # A review: PartitionSolver crashed on what solve_problem accepts or
+    # refuses by name (a list P, a number P, a tuple for the problem,
+    # initvals among its settings).
+    from qpsolvers import ParamError, ProblemError
+
+    solver = PartitionSolver()
+    listed = qpsolvers.Problem(np.eye(3).tolist(), np.ones(3))
+    assert np.allclose(solver.solve(listed).x, -np.ones(3))
+    with pytest.raises(ValueError, match="P has shape"):
+        solver.solve(qpsolvers.Problem(2.0, np.ones(1)))
+    with pytest.raises(ProblemError, match="qpsolvers.Problem, got tuple"):
+        solver.solve((np.eye(3), np.ones(3)))
+    with pytest.raises(ParamError, match="no initvals"):
+        PartitionSolver(initvals=np.zeros(3))
+    with pytest.raises(ParamError, match="unknown setting"):
+        PartitionSolver(foo=3)
+    with pytest.raises(ParamError, match="tol"):
+        PartitionSolver(tol=-1.0)

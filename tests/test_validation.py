@@ -62,7 +62,7 @@ def test_lb_above_ub():
     [
         (dict(A=np.ones((1, N + 1))), "A has shape"),
         (dict(b=np.ones(2)), "b has length 2"),
-        (dict(q=np.ones(N + 1)), "P has shape"),
+        (dict(q=np.ones(N + 1)), "q has length 5, but P has shape"),
         (dict(P=np.ones((N, N + 1))), "P has shape"),
         (dict(lb=np.zeros(N - 1)), "lb has length"),
         (dict(ub=np.zeros(N + 2)), "ub has length"),
@@ -238,7 +238,7 @@ def test_bad_initvals_and_active_set():
         solve(problem, active_set=qpsolvers.ActiveSet(lb_indices=[N]))
     with pytest.raises(ParamError, match="qpsolvers.ActiveSet"):
         solve(problem, active_set=[0])
-    with pytest.raises(ValueError, match="^initvals must be a real vector"):
+    with pytest.raises(ValueError, match="^initvals must be real numbers"):
         solve(problem, initvals=["a"] * N)
     # A float index, or a boolean mask passed for indices, is not cast.
     for indices in ([0.5], np.ones(N, dtype=bool).tolist()):
@@ -352,3 +352,50 @@ def test_small_sparse_A_beside_a_diagonal_P_is_read_dense(monkeypatch):
     assert spa.issparse(normalize(dense.P, dense.q, None, None, thin, dense.b).A)
     coupled = dense.P.toarray() + 1e-3 * np.eye(416, k=1) + 1e-3 * np.eye(416, k=-1)
     assert spa.issparse(normalize(coupled, dense.q, None, None, A, dense.b).A)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(P=[[1.0, 0.0], [0.0, 1.0, 2.0]]), "P must be a real array"),
+        (dict(q=np.array(["1"] * N)), "q must be real numbers, got dtype <U1"),
+        (dict(q=np.array(["2020-01-01"] * N, dtype="datetime64[D]")), "q must be real numbers"),
+        (dict(P=np.ma.masked_array(np.eye(N), mask=np.eye(N) == 0)), "P has masked entries"),
+        (dict(q=np.ones(N + 1)), r"q has length 5, but P has shape \(4, 4\)"),
+        (dict(P=None), r"P must be a matrix of shape \(4, 4\), got None"),
+    ],
+)
+def test_what_numpy_would_cast_or_misname_is_refused_naming_the_argument(overrides, message):
+    # A review's findings: a ragged list reached numpy's own message, strings
+    # and dates were cast to numbers, a mask was ignored, and q's length was
+    # reported as P's shape.
+    args = base(**overrides)
+    with pytest.raises(ValueError, match=message):
+        qpsolvers.solve_qp(**args, solver="partition")
+
+
+def test_a_masked_array_without_masked_entries_is_an_array():
+    args = base(P=np.ma.masked_array(np.eye(N)))
+    assert qpsolvers.solve_qp(**args, solver="partition") is not None
+
+
+def test_vectors_as_lists_or_numbers_reach_validation_through_partition_solve_qp():
+    # qpsolvers' Problem reads .ndim: a list or a number failed there with an
+    # AttributeError; as arrays they are solved, or refused by name.
+    from qpsolvers_partition import partition_solve_qp
+
+    x = partition_solve_qp(np.eye(3), [1, 1, 1], lb=[0, 0, 0], ub=(1, 1, 1))
+    assert np.array_equal(x, np.zeros(3))
+    with pytest.raises(ValueError, match="lb has length 1, expected 3"):
+        partition_solve_qp(np.eye(3), np.ones(3), lb=0.0)
+
+
+def test_overflowing_terms_end_unfound_not_in_a_zero_division():
+    # b = 1e308 beside G: the residuals' terms overflow to NaN, whose running
+    # maximum could end at 0 (ZeroDivisionError out of the solve, a review).
+    P = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    G, h = np.array([[1.0, -1.0, 0.0], [0.0, 1.0, 1.0]]), np.array([0.5, 2.0])
+    problem = qpsolvers.Problem(P, np.ones(3), G, h, A=np.ones((1, 3)), b=np.array([1e308]))
+    with np.errstate(all="ignore"):
+        solution = qpsolvers.solve_problem(problem, solver="partition")
+    assert not solution.found
