@@ -99,7 +99,8 @@ def solve_dual_active_set(qp: BoxQP, tol: float) -> Result | None:
     part = _partition(qp, n, active, kind, pinned)
     y = _lifted_multipliers(qp.m, m, keep, u, active, kind)
     x = np.clip(np.where(part.lower[:n], lb, np.where(part.upper[:n], ub, x)), lb, ub)
-    s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0))
+    # The lifted slacks: G x + w s = h (``_inequalities``).
+    s = np.where(part.lower[n:], 0.0, np.maximum(qp.b[m:] - A[m:, :n] @ x, 0.0) / ineq.weights)
     best, residual = _best_answer(qp, part, np.concatenate([x, s]), y)
     if not residual <= tol:
         return None

@@ -2,12 +2,21 @@
 
     G x <= h    <=>    G x + s = h,   s >= 0.
 
-The lifted problem in (x, s) has equality rows [A 0; G I], the bound s >= 0
+The lifted problem in (x, s) has equality rows [A 0; G W], the bound s >= 0
 and no curvature on s, so its P is singular and it goes through the proximal
-outer loop (``_proximal.py``). Its multipliers map back exactly: the
-stationarity row of s_i reads y_Gi + z_si = 0, so the qpsolvers multiplier of
-row i is z_i = y_Gi = -z_si >= 0 (z_si <= 0 at the active lower bound s_i = 0,
-and 0 when the row is inactive).
+outer loop (``_proximal.py``). W weighs each slack as its row of G weighs (a
+power of 2 near the row's max-norm, :func:`slack_weights`): with unit
+weights a row of norm 8e7 beside one of 6e-7 kept its slack fixed with a
+multiplier of -6e-10, within every sign test's rounding, which in x's
+stationarity is 8e7 times larger (a review's LP returned optimal with a
+dual residual of 0.46); weighed, that multiplier is the slack column's
+-0.05. The rows themselves keep their scale (scaling them instead cured
+that LP too, but left the duality gap of 81 of 300 problems with
+variables scaled by 1e+-4 at 1e-9, a review's invariance test). The
+multipliers map back exactly: the stationarity row of s_i reads
+w_i y_Gi + z_si = 0, so the qpsolvers multiplier of row i is
+z_i = y_Gi = -z_si / w_i >= 0 (z_si <= 0 at the active lower bound
+s_i = 0, and 0 when the row is inactive); the slack of row i is w_i s_i.
 """
 
 from __future__ import annotations
@@ -35,24 +44,27 @@ class Inequalities:
         ``kept.size`` variables and their rows the last ``kept.size`` rows.
     n :
         Number of original variables x.
+    weights :
+        The slack weights w of the kept rows in the lifted problem.
     """
 
     G: np.ndarray | spa.csr_matrix
     h: np.ndarray
     kept: np.ndarray
     n: int
+    weights: np.ndarray
 
     @property
     def p(self) -> int:
         return self.h.shape[0]
 
 
-def lift_matrix(A, G, n: int):
-    """Equality matrix [A 0; G I] of the lifted problem (sparse if any input is)."""
+def lift_matrix(A, G, n: int, weights: np.ndarray):
+    """Equality matrix [A 0; G W] of the lifted problem (sparse if any input is)."""
     p = G.shape[0]
     if spa.issparse(A) or spa.issparse(G) or n + p > DENSE_MAX:
         top = spa.hstack([spa.csr_matrix(A), spa.csr_matrix((A.shape[0], p))])
-        bottom = spa.hstack([spa.csr_matrix(G), spa.eye(p, format="csr")])
+        bottom = spa.hstack([spa.csr_matrix(G), spa.diags(weights, format="csr")])
         return spa.csr_matrix(spa.vstack([top, bottom]))
     # Filled in place: np.block took 13 us against 5 (6 + 20 rows, 30
     # variables), on solves of a few hundred.
@@ -60,7 +72,7 @@ def lift_matrix(A, G, n: int):
     lifted = np.zeros((m + p, n + p))
     lifted[:m, :n] = A
     lifted[m:, :n] = G
-    lifted[m + np.arange(p), n + np.arange(p)] = 1.0
+    lifted[m + np.arange(p), n + np.arange(p)] = weights
     return lifted
 
 
@@ -76,18 +88,75 @@ def lift_curvature(diag, P, p: int):
     return None, lifted
 
 
-def lift_point(x: np.ndarray, G, h: np.ndarray) -> np.ndarray:
-    """(x, s) with the slacks s = max(h - Gx, 0) of a warm-start point x."""
-    return np.concatenate([x, np.maximum(h - G @ x, 0.0)])
+def slack_weights(G, h: np.ndarray) -> np.ndarray:
+    """Powers of 2 within a factor 2 of each row's max-norm (exact: no rounding).
+
+    1 for a zero row, and wherever the weight or the slack h / w would leave
+    the float range (a row of subnormal entries).
+    """
+    norms = (
+        abs(G).max(axis=1).toarray().ravel()
+        if spa.issparse(G)
+        else np.abs(G).max(axis=1, initial=0.0)
+    )
+    _, exponent = np.frexp(norms)
+    weights = np.ldexp(1.0, np.clip(exponent, -1000, 1000))
+    usable = (norms > 0.0) & (np.abs(h) <= 1e300 * weights)
+    return np.where(usable, weights, 1.0)
 
 
-def row_multipliers(y_G: np.ndarray, kept: np.ndarray, p: int) -> np.ndarray:
+def lift_point(x: np.ndarray, G, h: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(x, s) with the slacks s = max(h - Gx, 0) / w of a warm-start point x."""
+    return np.concatenate([x, np.maximum(h - G @ x, 0.0) / weights])
+
+
+def row_multipliers(y_G: np.ndarray, ineq: Inequalities) -> np.ndarray:
     """qpsolvers' z (length p) from the multipliers of the slack rows.
 
     Rounding can leave an inactive row at -1e-17: z >= 0 is part of the
     answer's contract, so such values are clipped (the change is far below
-    the residual tolerance).
+    the residual tolerance, each slack weighing as its row).
     """
-    z = np.zeros(p)
-    z[kept] = np.maximum(y_G, 0.0)
+    z = np.zeros(ineq.p)
+    z[ineq.kept] = np.maximum(y_G, 0.0)
     return z
+
+
+def original_kkt(P_x: np.ndarray, q, A, b, ineq: Inequalities, lb, ub, x, y, z, z_box) -> dict:
+    """qpsolvers' residuals of the answer in the original variables, each relative to its terms.
+
+    The lifted problem's own tests measure the slacks in its variables; this
+    measures what qpsolvers will: P x + q + A'y + G'z + z_box, the rows
+    (G x <= h included) and the duality gap with h'z, each against the
+    largest of its terms (at least 1).
+    """
+    G, h = ineq.G, ineq.h
+    finite = np.isfinite(h)
+    Gx, GTz = G @ x, G.T @ z
+    ATy = A.T @ y if y.size else np.zeros_like(x)
+    dual = np.abs(P_x + q + ATy + GTz + z_box).max(initial=0.0)
+    dual_terms = max(1.0, *(float(np.abs(v).max(initial=0.0)) for v in (P_x, q, ATy, GTz, z_box)))
+    rows = np.abs(A @ x - b) if y.size else np.zeros(0)
+    primal = max(
+        float(rows.max(initial=0.0)),
+        float(np.maximum(Gx - h, 0.0).max(initial=0.0)),
+        float(np.maximum(lb - x, 0.0).max(initial=0.0)),
+        float(np.maximum(x - ub, 0.0).max(initial=0.0)),
+    )
+    primal_terms = max(
+        1.0,
+        float((abs(A) @ np.abs(x) + np.abs(b)).max(initial=0.0)) if y.size else 0.0,
+        float((abs(G) @ np.abs(x) + np.where(finite, np.abs(h), 0.0)).max(initial=0.0)),
+    )
+    low = np.where(np.isfinite(lb), lb, 0.0) @ np.minimum(z_box, 0.0)
+    up = np.where(np.isfinite(ub), ub, 0.0) @ np.maximum(z_box, 0.0)
+    terms = (x @ P_x, q @ x, b @ y if y.size else 0.0, np.where(finite, h, 0.0) @ z, low, up)
+    gap = abs(sum(terms))
+    return {
+        "primal_residual": primal,
+        "dual_residual": float(dual),
+        "duality_gap": float(gap),
+        "primal_residual_rel": primal / primal_terms,
+        "dual_residual_rel": float(dual) / dual_terms,
+        "duality_gap_rel": float(gap) / max(1.0, *(abs(float(t)) for t in terms)),
+    }

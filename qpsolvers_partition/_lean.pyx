@@ -25,7 +25,7 @@ compressed by a sparse Cholesky in a fill-reducing order (``Factor``,
 
 from libc.float cimport DBL_EPSILON, DBL_MIN
 from libc.math cimport INFINITY, fabs, sqrt
-from libc.stdint cimport uint64_t
+from libc.stdint cimport uint32_t, uint64_t
 from libc.stdlib cimport qsort
 from libc.string cimport memcpy
 from scipy.linalg.cython_blas cimport dgemm, dgemv, dsyrk, dtrsv
@@ -651,16 +651,24 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
     cdef double* scale = &v[0, 0]
     cdef double* total = &v[1, 0]
     cdef double* column
+    cdef const uint64_t* row
+    cdef const uint32_t* half
+    cdef int* count = &counts[1]
     cdef double top, a
     with nogil:
         # Row by row (A is C-ordered): the scales and each column's nonzeros.
+        # An entry is nonzero where its bits are, sign aside (-0.0 is zero,
+        # NaN is not, as for != 0.0): integer tests, which the compiler
+        # vectorises, where the float comparison took a parity test and a
+        # conditional move an entry, half of this function (measured).
         for i in range(m):
             top = _max_abs(&A[i, 0], n)
             scale[i] = 1.0 / top if top > 0.0 else 1.0
             v[2, i] = b_in[i] * scale[i]
             v[3, i] = fabs(v[2, i])
+            half = <const uint32_t*> &A[i, 0]
             for j in range(n):
-                counts[j + 1] += A[i, j] != 0.0
+                count[j] += (half[2 * j] | (half[2 * j + 1] & 0x7FFFFFFF)) != 0
         for j in range(n):
             nnz += counts[j + 1]
             counts[j + 1] += counts[j]
@@ -692,9 +700,10 @@ def prepare(const double[:, ::1] A, const double[::1] b_in):
             # an entry, mispredicted at each nonzero, took a third more).
             for i in range(m):
                 nz = 0
+                row = <const uint64_t*> &A[i, 0]
                 for j in range(n):
                     row_nonzeros[nz] = <int>j
-                    nz += A[i, j] != 0.0
+                    nz += (row[j] & MAGNITUDE) != 0
                 for e in range(nz):
                     j = row_nonzeros[e]
                     a = A[i, j] * scale[i]

@@ -15,7 +15,7 @@ import scipy.sparse as spa
 from qpsolvers import ParamError, ProblemError
 from scipy.linalg import lapack
 
-from ._inequalities import Inequalities, lift_curvature, lift_matrix
+from ._inequalities import Inequalities, lift_curvature, lift_matrix, slack_weights
 from ._kkt import cholesky
 from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._sparse_curvature import definite_part, semidefinite_part
@@ -156,6 +156,8 @@ def refuse_complex(v, name: str) -> None:
     argument). An array's dtype first: the general test takes 1.5 us, 7
     times a frame.
     """
+    if type(v) is np.ndarray and v.dtype.kind in "fiub":
+        return  # the common case, in one test
     if not (isinstance(v, np.ndarray) or spa.issparse(v)):
         try:
             v = np.asarray(v)
@@ -525,18 +527,19 @@ def _lift(qp: BoxQP, G, h) -> BoxQP:
     kept = np.flatnonzero(np.isfinite(h))
     p = kept.size
     diag, dense = lift_curvature(qp.diag, qp.P, p)
+    weights = slack_weights(G[kept], h[kept])
     return BoxQP(
         diag,
         dense,
         np.concatenate([qp.q, np.zeros(p)]),
-        lift_matrix(qp.A, G[kept], n),
+        lift_matrix(qp.A, G[kept], n, weights),
         np.concatenate([qp.b, h[kept]]),
         np.concatenate([qp.lb, np.zeros(p)]),
         np.concatenate([qp.ub, np.full(p, np.inf)]),
         qp.has_lb,
         qp.has_ub,
         singular=qp.singular or p > 0,
-        ineq=Inequalities(G, h, kept, n),
+        ineq=Inequalities(G, h, kept, n, weights),
         nonconvexity=qp.nonconvexity,
     )
 

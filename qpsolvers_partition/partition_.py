@@ -27,7 +27,7 @@ from ._alm import solve_alm
 from ._box import Partition
 from ._deadline import OutOfTime, deadline
 from ._dual_active_set import solve_dual_active_set
-from ._inequalities import lift_point, row_multipliers
+from ._inequalities import lift_point, original_kkt, row_multipliers
 from ._interior import solve_interior
 from ._kkt import SPARSE_MIN_ROWS
 from ._proximal import alm_first, polish_seed, solve_proximal
@@ -56,6 +56,11 @@ SETTINGS = frozenset(f.name for f in dataclasses.fields(Settings) if f.name != "
 # steps of every iteration: a solve may overrun by the work between two
 # checks, one step or a few exact solves, see docs/api.md).
 TIME_LIMIT = "time_limit"
+# Status of an answer that a path accepted but whose residuals in the
+# original variables (qpsolvers' measure, each relative to its terms) exceed
+# ORIGINAL_TOL (``_accurate``): reported not found.
+INACCURATE = "inaccurate"
+ORIGINAL_TOL = 1e-9
 
 
 def partition_solve_problem(
@@ -159,7 +164,7 @@ def solve_with_curvature(
         result, info = Result(TIME_LIMIT, None, None, 0, None), {}
     except KeyError as e:  # qpsolvers would report a KeyError as "not installed"
         raise SolverError(f"partition solver internal error: {e!r}") from e
-    solution = _solution(problem, qp, result)
+    solution = _solution(problem, qp, result, options)
     solution.extras.update(info)
     solution.build_time = solve_start - build_start
     solution.solve_time = time.perf_counter() - solve_start
@@ -419,7 +424,7 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
         raise ValueError(f"initvals must be a finite vector of length {n}")
     if ineq is None:
         return x0
-    return lift_point(x0, ineq.G[ineq.kept], ineq.h[ineq.kept])
+    return lift_point(x0, ineq.G[ineq.kept], ineq.h[ineq.kept], ineq.weights)
 
 
 def _mask(indices, n: int, name: str) -> np.ndarray:
@@ -440,7 +445,47 @@ def _mask(indices, n: int, name: str) -> np.ndarray:
     return mask
 
 
-def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
+def _accurate(kkt: dict, options: Settings) -> bool:
+    """Whether each residual is within ``ORIGINAL_TOL`` of its terms (or ``tol``'s 1000
+    times), or within ``eps_abs`` absolutely.
+
+    The paths accept an answer by their own tests, in their own scaling (rows
+    at unit norm, equilibrated, or lifted with slacks); this is qpsolvers'
+    measure of the answer returned, a last check that no path's scaling hid
+    an error (a review's answers with G, returned optimal at a relative dual
+    residual of 0.01-0.5, would now fail it).
+    """
+    bound, eps = max(ORIGINAL_TOL, 1e3 * options.tol), options.eps_abs
+    return (
+        (kkt["primal_residual_rel"] <= bound or kkt["primal_residual"] <= eps)
+        and (kkt["dual_residual_rel"] <= bound or kkt["dual_residual"] <= eps)
+        and (kkt["duality_gap_rel"] <= bound or kkt["duality_gap"] <= eps)
+    )
+
+
+def _original_kkt(qp: BoxQP, x, y, z, z_box) -> dict:
+    """:func:`_inequalities.original_kkt` of the lifted problem's answer."""
+    n, m = x.size, y.size
+    P_x = qp.diag[:n] * x if qp.diag is not None else qp.P[:n, :n] @ x
+    A = qp.A[:m, :n]
+    return original_kkt(P_x, qp.q[:n], A, qp.b[:m], qp.ineq, qp.lb[:n], qp.ub[:n], x, y, z, z_box)
+
+
+def _unscaled(certificate: np.ndarray, ineq, status: str) -> np.ndarray:
+    """A certificate in the rows and slacks of [A 0; G I], as documented.
+
+    The lifted problem weighs the slacks (``_inequalities``): a ray's slack
+    entries take their weights; a Farkas vector's rows are G's own.
+    """
+    if ineq is None or status == "primal_infeasible":
+        return certificate
+    k = ineq.kept.size
+    certificate = certificate.copy()
+    certificate[certificate.size - k :] *= ineq.weights
+    return certificate
+
+
+def _solution(problem: Problem, qp: BoxQP, result: Result, options: Settings) -> Solution:
     solution = Solution(problem)
     solution.found = result.status == "optimal"
     extras = {
@@ -449,7 +494,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
         "safeguards": result.safeguards,
     }
     if result.certificate is not None:
-        extras["certificate"] = result.certificate
+        extras["certificate"] = _unscaled(result.certificate, qp.ineq, result.status)
     solution.extras = extras
     if not solution.found:
         return solution
@@ -463,7 +508,7 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
     if ineq is not None:
         # Map the lifted (x, s) problem back: slacks and their rows come last.
         n, k = ineq.n, ineq.kept.size
-        z = row_multipliers(y[y.size - k :], ineq.kept, ineq.p)
+        z = row_multipliers(y[y.size - k :], ineq)
         rows = ineq.kept[fixed[n:]].tolist()
         x, y, z_box, fixed, lower_active = (
             x[:n],
@@ -472,6 +517,14 @@ def _solution(problem: Problem, qp: BoxQP, result: Result) -> Solution:
             fixed[:n],
             lower_active[:n],
         )
+        objective = kkt["objective"]
+        kkt = _original_kkt(qp, x, y, z, z_box)
+        kkt["objective"] = objective
+    if not _accurate(kkt, options):
+        extras["status"] = INACCURATE
+        extras["kkt"] = kkt
+        solution.found = False
+        return solution
     solution.x = x
     solution.y = y if problem.A is not None else np.empty(0)
     solution.z = z

@@ -245,3 +245,82 @@ def test_the_polish_without_free_slacks_is_the_polish_with_them(monkeypatch, see
     np.testing.assert_allclose(x1, x2, rtol=0, atol=1e-10)
     np.testing.assert_allclose(y1, y2, rtol=0, atol=1e-10)
     np.testing.assert_allclose(x1[:n], sol.x, rtol=0, atol=1e-9)
+
+
+def _rows_apart_lp():
+    # A review's LP: rows of G of norms 6e-7 and 8e7. With unit slack
+    # weights the slack of the large row stayed fixed with a multiplier of
+    # -6e-10 (within every sign test's rounding), which x's stationarity
+    # weighs 8e7 times: an answer returned optimal with qpsolvers' dual
+    # residual 0.46, by the interior point method and by the other paths.
+    q = np.array([-1.8561872258680856, -0.5653651991031247])
+    G = np.array(
+        [
+            [5.9232117775918418e-07, 3.0156561965622681e-08],
+            [4.1419426245105758e07, -7.9903344775661424e07],
+        ]
+    )
+    h = np.array([2.3691678963636734e-07, -6.2358580310420997e07])
+    lb = np.array([-np.inf, 0.17782591214723664])
+    ub = np.array([np.inf, 1.5921773644751775])
+    return qpsolvers.Problem(np.zeros((2, 2)), q, G=G, h=h, lb=lb, ub=ub)
+
+
+def _is_the_minimiser(solution, problem) -> bool:
+    norms = np.abs(problem.G).max(axis=1)
+    normalised = qpsolvers.Problem(
+        problem.P, problem.q, G=problem.G / norms[:, None], h=problem.h / norms,
+        lb=problem.lb, ub=problem.ub,
+    )  # fmt: skip
+    reference = solve(normalised)
+    q, h = problem.q, problem.h
+    # Terms of about 2 (|q|, |G'z|): qpsolvers' absolute residuals.
+    return (
+        reference.found
+        and solution.dual_residual() <= 1e-12
+        and solution.duality_gap() <= 1e-12
+        and solution.primal_residual() <= 1e-12 * np.abs(h).max()
+        and (solution.z >= 0.0).all()
+        and abs(q @ solution.x - q @ reference.x) <= 1e-12 * abs(q @ reference.x)
+    )
+
+
+def test_rows_of_G_on_scales_far_apart_give_the_minimiser():
+    problem = _rows_apart_lp()
+    solution = solve(problem)
+    assert solution.found and _is_the_minimiser(solution, problem)
+
+
+@pytest.mark.parametrize("weighed", [True, False])
+def test_no_path_returns_a_wrong_answer_for_rows_far_apart(weighed, monkeypatch):
+    # Without the interior point method, with the slacks weighed or not (as
+    # before the weights), the answer is the minimiser or not found: the
+    # check of qpsolvers' residuals in the original variables refuses the
+    # rest (status "inaccurate").
+    from qpsolvers_partition import _validation
+
+    if not weighed:
+        monkeypatch.setattr(_validation, "slack_weights", lambda G, h: np.ones(G.shape[0]))
+    problem = _rows_apart_lp()
+    with without_interior_point():
+        solution = solve(problem)
+    assert (solution.found and _is_the_minimiser(solution, problem)) or (
+        not solution.found and solution.extras["status"] in ("inaccurate", "stalled", "max_iter")
+    )
+    if not weighed:
+        assert solution.extras["status"] == "inaccurate"
+
+
+def test_slack_weights_are_powers_of_2_near_the_rows_norms():
+    from qpsolvers_partition._inequalities import slack_weights
+
+    G = np.array([[3.0, -5.0], [0.0, 0.0], [1e-310, 0.0], [1e-200, 1e-201], [8e7, 1.0]])
+    h = np.array([1.0, 1.0, 1.0, 1e250, -6e7])
+    weights = slack_weights(G, h)
+    assert np.array_equal(np.frexp(weights)[0], np.full(5, 0.5))  # powers of 2: exact
+    assert weights[1] == 1.0  # a zero row
+    assert weights[3] == 1.0  # h / w would leave the float range
+    norms = np.abs(G).max(axis=1) / weights
+    for i in (0, 4):
+        assert 0.5 <= norms[i] < 1.0
+    assert np.array_equal(slack_weights(spa.csr_matrix(G), h), weights)

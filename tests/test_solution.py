@@ -117,3 +117,31 @@ def test_a_variable_at_its_upper_bound_with_zero_multiplier_is_listed_there():
     assert sol.extras["active_set"].lb_indices == []
     again = solve(problem, active_set=sol.extras["active_set"])
     assert again.found and np.allclose(again.x, 1.0)
+
+
+def test_an_answer_whose_residuals_miss_in_the_original_variables_is_not_found(monkeypatch):
+    # The last check (partition_._accurate): whatever a path accepted in its
+    # own scaling, qpsolvers' residuals of the returned answer must be within
+    # 1e-9 of their terms (or 1000 tol, or eps_abs absolutely).
+    from qpsolvers_partition import partition_
+    from qpsolvers_partition._active_set import Result
+    from qpsolvers_partition._box import Partition
+
+    problem = muscle_like()
+    right = solve(problem)
+    at_bounds = Partition(right.z_box < 0.0, right.z_box > 0.0)
+
+    def answer(x):
+        def fake(qp, options, seed, initvals, settings):
+            return Result("optimal", x, right.y.copy(), 0, at_bounds), {}
+
+        return fake
+
+    wrong = right.x + np.array([1e-6, 0.0, 0.0])
+    monkeypatch.setattr(partition_, "_solve", answer(wrong))
+    refused = solve(problem)
+    assert not refused.found and refused.extras["status"] == "inaccurate"
+    assert refused.extras["kkt"]["primal_residual"] > 1e-7
+    assert solve(problem, eps_abs=1e-5).found  # within the caller's absolute tolerance
+    monkeypatch.setattr(partition_, "_solve", answer(right.x.copy()))
+    assert solve(problem).found
