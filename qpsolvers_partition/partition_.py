@@ -100,10 +100,12 @@ def partition_solve_problem(
     :
         Solution with ``x``, ``y``, ``z``, ``z_box``, ``obj``, ``found`` and
         ``extras``: ``status`` (``optimal``, ``primal_infeasible``,
-        ``dual_infeasible``, ``max_iter``, ``stalled``, ``time_limit`` or
-        ``nonconvex``), ``iterations`` (Newton steps after the first; 0
-        after a time limit), ``safeguards``, when found ``active_set`` and
-        ``kkt`` (absolute and relative residuals), ``proximal_iterations``
+        ``dual_infeasible``, ``max_iter``, ``stalled``, ``time_limit``,
+        ``nonconvex`` or ``inaccurate``: an answer whose residuals in the
+        original variables miss 1e-9 of their terms), ``iterations``
+        (Newton steps after the first; 0 after a time limit),
+        ``safeguards``, when found ``active_set`` and ``kkt`` (absolute and
+        relative residuals), ``proximal_iterations``
         and ``rho`` (semidefinite or weakly nonconvex P, or G; not after a
         time limit) and, when infeasible, ``certificate``: a vector ``w`` with
         ``min_{lb<=x<=ub} w'Ax > w'b``, or when unbounded a direction ``d``
@@ -475,14 +477,15 @@ def _unscaled(certificate: np.ndarray, ineq, status: str) -> np.ndarray:
     """A certificate in the rows and slacks of [A 0; G I], as documented.
 
     The lifted problem weighs the slacks (``_inequalities``): a ray's slack
-    entries take their weights; a Farkas vector's rows are G's own.
+    entries take their weights (then the unit max-norm again); a Farkas
+    vector's rows are G's own.
     """
     if ineq is None or status == "primal_infeasible":
         return certificate
     k = ineq.kept.size
     certificate = certificate.copy()
     certificate[certificate.size - k :] *= ineq.weights
-    return certificate
+    return certificate / np.abs(certificate).max()
 
 
 def _solution(problem: Problem, qp: BoxQP, result: Result, options: Settings) -> Solution:
