@@ -194,6 +194,10 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
     definite P), then the interior point method (``_interior``). A definite
     diagonal P (the muscle problems) goes to the dual iteration at once.
     """
+    if qp.ineq is not None:
+        refuted = _zero_row_refuted(qp.ineq, qp.m, options.eps_abs)
+        if refuted is not None:
+            return refuted, {}
     if qp.nonconvexity:
         return solve_weakly_convex(qp, options, seed, _anchor(qp, initvals))
     interior_first = _interior_first(qp)
@@ -217,6 +221,27 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
     if "max_iter" not in settings:
         options.max_iter = default_max_iter(qp.n)
     return _solve_definite(qp, options, seed, interior=not interior_first), {}
+
+
+def _zero_row_refuted(ineq, m: int, eps_abs: float) -> Result | None:
+    """primal_infeasible at once when a zero row of G has h < -eps_abs (0 <= h fails).
+
+    The iterations find it too, but slowly: a review's problem with 107 rows
+    of G took 2.7-9 s to report it. The certificate is that row's unit vector
+    among the lifted rows (its slack s >= 0 cannot reach h < 0).
+    """
+    G = ineq.G[ineq.kept]
+    empty = (
+        abs(G).max(axis=1).toarray().ravel()
+        if spa.issparse(G)
+        else np.abs(G).max(axis=1, initial=0.0)
+    ) == 0.0
+    refuted = np.flatnonzero(empty & (ineq.h[ineq.kept] < -eps_abs))
+    if not refuted.size:
+        return None
+    certificate = np.zeros(m)
+    certificate[m - ineq.kept.size + refuted[0]] = 1.0
+    return Result("primal_infeasible", None, None, 0, None, ["zero_row"], certificate)
 
 
 def _interior_first(qp: BoxQP) -> bool:

@@ -324,3 +324,23 @@ def test_slack_weights_are_powers_of_2_near_the_rows_norms():
     for i in (0, 4):
         assert 0.5 <= norms[i] < 1.0
     assert np.array_equal(slack_weights(spa.csr_matrix(G), h), weights)
+
+
+def test_a_zero_row_of_G_with_h_below_zero_is_infeasible_at_once():
+    # A review's problem took 2.7-9 s to report it through the iterations.
+    rng = np.random.default_rng(11)
+    n, p = 60, 40
+    G = rng.standard_normal((p, n))
+    G[7] = 0.0
+    h = np.abs(rng.standard_normal(p))
+    h[7] = -0.18
+    A = rng.standard_normal((5, n))
+    problem = qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h, A=A, b=A @ np.zeros(n))
+    solution = solve(problem)
+    assert not solution.found and solution.extras["status"] == "primal_infeasible"
+    assert solution.extras["safeguards"] == ["zero_row"]
+    w = solution.extras["certificate"]
+    assert w.shape == (5 + p,) and w[5 + 7] == 1.0 and np.abs(w).sum() == 1.0
+    # Within eps_abs the row is met (0 <= h + eps_abs): the problem is solved.
+    h[7] = -1e-13
+    assert solve(qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h), eps_abs=1e-12).found
