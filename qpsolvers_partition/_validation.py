@@ -403,13 +403,23 @@ def _definite_when_shifted(P: np.ndarray, relative: float) -> bool:
 
 
 def normalize(
-    P, q, G=None, h=None, A=None, b=None, lb=None, ub=None, curvature: tuple | None = None
+    P,
+    q,
+    G=None,
+    h=None,
+    A=None,
+    b=None,
+    lb=None,
+    ub=None,
+    curvature: tuple | None = None,
+    weighed_slacks: bool = True,
 ) -> BoxQP:
     """Check the arguments of a QP and return its canonical form.
 
     ``curvature`` is ``(qp.diag, qp.P, qp.singular, qp.nonconvexity)`` of an earlier result for
     the very same P: the analysis of P (an O(n^2) scan when it is dense) is
-    then skipped.
+    then skipped. With ``weighed_slacks`` False the slacks of G's rows have
+    unit weights (``_inequalities``).
 
     Raises
     ------
@@ -458,7 +468,7 @@ def normalize(
             A = A.toarray()
     given = (lb is not None, ub is not None)
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)
-    return qp if G is None else _lift(qp, G, h)
+    return qp if G is None else _lift(qp, G, h, weighed_slacks)
 
 
 def check_settings(settings: dict) -> None:
@@ -515,7 +525,7 @@ def _check_vectors(q, A, b, lb, ub) -> None:
         raise ValueError(f"lb > ub at index {i} ({lb[i]} > {ub[i]})")
 
 
-def _lift(qp: BoxQP, G, h) -> BoxQP:
+def _lift(qp: BoxQP, G, h, weighed: bool) -> BoxQP:
     """The problem in (x, s) with G x + s = h, s >= 0 (rows with h = +inf dropped)."""
     n = qp.n
     G = _as_matrix(G, "G", (None, n))
@@ -527,7 +537,7 @@ def _lift(qp: BoxQP, G, h) -> BoxQP:
     kept = np.flatnonzero(np.isfinite(h))
     p = kept.size
     diag, dense = lift_curvature(qp.diag, qp.P, p)
-    weights = slack_weights(G[kept], h[kept])
+    weights = slack_weights(G[kept], h[kept]) if weighed else np.ones(p)
     return BoxQP(
         diag,
         dense,

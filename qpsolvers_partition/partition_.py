@@ -61,6 +61,11 @@ TIME_LIMIT = "time_limit"
 # ORIGINAL_TOL (``_accurate``): reported not found.
 INACCURATE = "inaccurate"
 ORIGINAL_TOL = 1e-9
+# Statuses after which a problem with G is solved again with unit slack
+# weights: on a review's invariance runs (300 seeds) the weights cured rows
+# scaled 1e+-8 (40 -> 15 not found, 3 wrong -> 0) and hurt variables scaled
+# 1e+-4 (1 -> 17 not found), which unit weights then solve.
+RETRIED = ("stalled", "max_iter", INACCURATE)
 
 
 def partition_solve_problem(
@@ -156,6 +161,30 @@ def solve_with_curvature(
         seed = Partition(seed.lower & np.isfinite(qp.lb), seed.upper & np.isfinite(qp.ub))
     options = Settings(verbose=verbose, **settings)
     solve_start = time.perf_counter()
+    solution = _attempt(problem, qp, options, seed, initvals, settings, build_start)
+    budget = settings.get("max_iter", BUDGET_MIN_ITER) < BUDGET_MIN_ITER
+    if (
+        qp.ineq is not None
+        and solution.extras["status"] in RETRIED
+        and (qp.ineq.weights != 1.0).any()
+        and not budget
+    ):
+        # The slacks with unit weights, a second opinion (see _inequalities).
+        unit = normalize(*problem.unpack(), weighed_slacks=False)
+        again = _attempt(
+            problem, unit, options, _seed(unit, initvals, active_set), initvals, settings,
+            build_start,
+        )  # fmt: skip
+        if again.found:
+            again.extras["safeguards"] = [*again.extras["safeguards"], "unit_slack_weights"]
+            solution = again
+    solution.build_time = solve_start - build_start
+    solution.solve_time = time.perf_counter() - solve_start
+    return solution, curvature
+
+
+def _attempt(problem, qp: BoxQP, options: Settings, seed, initvals, settings, build_start):
+    """The Solution of one solve of ``qp`` (within the time limit counted from build_start)."""
     try:
         if options.time_limit < math.inf:
             with deadline(build_start, options.time_limit):
@@ -168,9 +197,7 @@ def solve_with_curvature(
         raise SolverError(f"partition solver internal error: {e!r}") from e
     solution = _solution(problem, qp, result, options)
     solution.extras.update(info)
-    solution.build_time = solve_start - build_start
-    solution.solve_time = time.perf_counter() - solve_start
-    return solution, curvature
+    return solution
 
 
 def validate_settings(settings: dict) -> None:

@@ -344,3 +344,27 @@ def test_a_zero_row_of_G_with_h_below_zero_is_infeasible_at_once():
     # Within eps_abs the row is met (0 <= h + eps_abs): the problem is solved.
     h[7] = -1e-13
     assert solve(qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h), eps_abs=1e-12).found
+
+
+def test_a_problem_with_G_that_the_weighed_slacks_do_not_solve_is_solved_with_unit_weights(
+    monkeypatch,
+):
+    # The second opinion of solve_with_curvature: stalled (or max_iter, or
+    # inaccurate) with the weights, then solved with unit weights. Here the
+    # weighed attempt is made to stall; a budget (max_iter below 200) skips it.
+    from qpsolvers_partition._active_set import Result
+
+    original = partition_._solve
+
+    def stalls_when_weighed(qp, options, seed, initvals, settings):
+        if (qp.ineq.weights != 1.0).any():
+            return Result("stalled", None, None, 0, None), {}
+        return original(qp, options, seed, initvals, settings)
+
+    monkeypatch.setattr(partition_, "_solve", stalls_when_weighed)
+    G = np.array([[1.0, 1.0], [8.0, -3.0]])  # max-norms 1 and 8: weights 2 and 16
+    problem = qpsolvers.Problem(np.eye(2), -np.ones(2), G=G, h=np.array([1.0, 4.0]))
+    solution = solve(problem)
+    assert solution.found and "unit_slack_weights" in solution.extras["safeguards"]
+    assert np.allclose(solution.x, [0.5, 0.5])
+    assert solve(problem, max_iter=50).extras["status"] == "stalled"
