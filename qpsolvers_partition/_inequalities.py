@@ -46,6 +46,10 @@ class Inequalities:
         Number of original variables x.
     weights :
         The slack weights w of the kept rows in the lifted problem.
+    rows :
+        The kept rows of G (those of the lifted problem).
+    empty :
+        Which kept rows have no nonzero entry.
     """
 
     G: np.ndarray | spa.csr_matrix
@@ -53,6 +57,8 @@ class Inequalities:
     kept: np.ndarray
     n: int
     weights: np.ndarray
+    rows: np.ndarray | spa.csr_matrix
+    empty: np.ndarray
 
     @property
     def p(self) -> int:
@@ -88,17 +94,19 @@ def lift_curvature(diag, P, p: int):
     return None, lifted
 
 
-def slack_weights(G, h: np.ndarray) -> np.ndarray:
+def row_norms(G) -> np.ndarray:
+    """The max-norm of each row of G (dense or sparse)."""
+    if spa.issparse(G):
+        return abs(G).max(axis=1).toarray().ravel()
+    return np.abs(G).max(axis=1, initial=0.0)
+
+
+def slack_weights(norms: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Powers of 2 within a factor 2 of each row's max-norm (exact: no rounding).
 
     1 for a zero row, and wherever the weight or the slack h / w would leave
     the float range (a row of subnormal entries).
     """
-    norms = (
-        abs(G).max(axis=1).toarray().ravel()
-        if spa.issparse(G)
-        else np.abs(G).max(axis=1, initial=0.0)
-    )
     _, exponent = np.frexp(norms)
     weights = np.ldexp(1.0, np.clip(exponent, -1000, 1000))
     usable = (norms > 0.0) & (np.abs(h) <= 1e300 * weights)
@@ -128,35 +136,30 @@ def original_kkt(P_x: np.ndarray, q, A, b, ineq: Inequalities, lb, ub, x, y, z, 
     The lifted problem's own tests measure the slacks in its variables; this
     measures what qpsolvers will: P x + q + A'y + G'z + z_box, the rows
     (G x <= h included) and the duality gap with h'z, each against the
-    largest of its terms (at least 1).
+    largest of its terms (at least 1). Rows with h = +inf have z = 0 and
+    cannot be violated: only the kept rows count.
     """
-    G, h = ineq.G, ineq.h
-    finite = np.isfinite(h)
-    Gx, GTz = G @ x, G.T @ z
-    ATy = A.T @ y if y.size else np.zeros_like(x)
-    dual = np.abs(P_x + q + ATy + GTz + z_box).max(initial=0.0)
+    G, h, z = ineq.rows, ineq.h[ineq.kept], z[ineq.kept]
+    GTz = G.T @ z
+    has_rows = y.size > 0
+    ATy = A.T @ y if has_rows else 0.0 * x
+    dual = float(np.abs(P_x + q + ATy + GTz + z_box).max(initial=0.0))
     dual_terms = max(1.0, *(float(np.abs(v).max(initial=0.0)) for v in (P_x, q, ATy, GTz, z_box)))
-    rows = np.abs(A @ x - b) if y.size else np.zeros(0)
-    primal = max(
-        float(rows.max(initial=0.0)),
-        float(np.maximum(Gx - h, 0.0).max(initial=0.0)),
-        float(np.maximum(lb - x, 0.0).max(initial=0.0)),
-        float(np.maximum(x - ub, 0.0).max(initial=0.0)),
-    )
-    primal_terms = max(
-        1.0,
-        float((abs(A) @ np.abs(x) + np.abs(b)).max(initial=0.0)) if y.size else 0.0,
-        float((abs(G) @ np.abs(x) + np.where(finite, np.abs(h), 0.0)).max(initial=0.0)),
-    )
+    bounds = float(np.maximum(np.maximum(lb - x, x - ub), 0.0).max(initial=0.0))
+    primal = max(float(np.maximum(G @ x - h, 0.0).max(initial=0.0)), bounds)
+    primal_terms = max(1.0, float((abs(G) @ np.abs(x) + np.abs(h)).max(initial=0.0)))
+    if has_rows:
+        primal = max(primal, float(np.abs(A @ x - b).max(initial=0.0)))
+        primal_terms = max(primal_terms, float((abs(A) @ np.abs(x) + np.abs(b)).max(initial=0.0)))
     low = np.where(np.isfinite(lb), lb, 0.0) @ np.minimum(z_box, 0.0)
     up = np.where(np.isfinite(ub), ub, 0.0) @ np.maximum(z_box, 0.0)
-    terms = (x @ P_x, q @ x, b @ y if y.size else 0.0, np.where(finite, h, 0.0) @ z, low, up)
+    terms = (x @ P_x, q @ x, b @ y if has_rows else 0.0, h @ z, low, up)
     gap = abs(sum(terms))
     return {
         "primal_residual": primal,
-        "dual_residual": float(dual),
+        "dual_residual": dual,
         "duality_gap": float(gap),
         "primal_residual_rel": primal / primal_terms,
-        "dual_residual_rel": float(dual) / dual_terms,
+        "dual_residual_rel": dual / dual_terms,
         "duality_gap_rel": float(gap) / max(1.0, *(abs(float(t)) for t in terms)),
     }

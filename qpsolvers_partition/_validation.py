@@ -15,7 +15,7 @@ import scipy.sparse as spa
 from qpsolvers import ParamError, ProblemError
 from scipy.linalg import lapack
 
-from ._inequalities import Inequalities, lift_curvature, lift_matrix, slack_weights
+from ._inequalities import Inequalities, lift_curvature, lift_matrix, row_norms, slack_weights
 from ._kkt import cholesky
 from ._newton import _lean  # the compiled kernel, or None where it is not built
 from ._sparse_curvature import definite_part, semidefinite_part
@@ -537,19 +537,21 @@ def _lift(qp: BoxQP, G, h, weighed: bool) -> BoxQP:
     kept = np.flatnonzero(np.isfinite(h))
     p = kept.size
     diag, dense = lift_curvature(qp.diag, qp.P, p)
-    weights = slack_weights(G[kept], h[kept]) if weighed else np.ones(p)
+    rows = G[kept]
+    norms = row_norms(rows)
+    weights = slack_weights(norms, h[kept]) if weighed else np.ones(p)
     return BoxQP(
         diag,
         dense,
         np.concatenate([qp.q, np.zeros(p)]),
-        lift_matrix(qp.A, G[kept], n, weights),
+        lift_matrix(qp.A, rows, n, weights),
         np.concatenate([qp.b, h[kept]]),
         np.concatenate([qp.lb, np.zeros(p)]),
         np.concatenate([qp.ub, np.full(p, np.inf)]),
         qp.has_lb,
         qp.has_ub,
         singular=qp.singular or p > 0,
-        ineq=Inequalities(G, h, kept, n, weights),
+        ineq=Inequalities(G, h, kept, n, weights, rows, norms == 0.0),
         nonconvexity=qp.nonconvexity,
     )
 

@@ -257,13 +257,9 @@ def _zero_row_refuted(ineq, m: int, eps_abs: float) -> Result | None:
     of G took 2.7-9 s to report it. The certificate is that row's unit vector
     among the lifted rows (its slack s >= 0 cannot reach h < 0).
     """
-    G = ineq.G[ineq.kept]
-    empty = (
-        abs(G).max(axis=1).toarray().ravel()
-        if spa.issparse(G)
-        else np.abs(G).max(axis=1, initial=0.0)
-    ) == 0.0
-    refuted = np.flatnonzero(empty & (ineq.h[ineq.kept] < -eps_abs))
+    if not ineq.empty.any():
+        return None
+    refuted = np.flatnonzero(ineq.empty & (ineq.h[ineq.kept] < -eps_abs))
     if not refuted.size:
         return None
     certificate = np.zeros(m)
@@ -478,7 +474,7 @@ def _anchor(qp: BoxQP, initvals) -> np.ndarray | None:
         raise ValueError(f"initvals must be a finite vector of length {n}")
     if ineq is None:
         return x0
-    return lift_point(x0, ineq.G[ineq.kept], ineq.h[ineq.kept], ineq.weights)
+    return lift_point(x0, ineq.rows, ineq.h[ineq.kept], ineq.weights)
 
 
 def _mask(indices, n: int, name: str) -> np.ndarray:

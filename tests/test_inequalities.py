@@ -300,7 +300,7 @@ def test_no_path_returns_a_wrong_answer_for_rows_far_apart(weighed, monkeypatch)
     from qpsolvers_partition import _validation
 
     if not weighed:
-        monkeypatch.setattr(_validation, "slack_weights", lambda G, h: np.ones(G.shape[0]))
+        monkeypatch.setattr(_validation, "slack_weights", lambda norms, h: np.ones(norms.size))
     problem = _rows_apart_lp()
     with without_interior_point():
         solution = solve(problem)
@@ -312,18 +312,18 @@ def test_no_path_returns_a_wrong_answer_for_rows_far_apart(weighed, monkeypatch)
 
 
 def test_slack_weights_are_powers_of_2_near_the_rows_norms():
-    from qpsolvers_partition._inequalities import slack_weights
+    from qpsolvers_partition._inequalities import row_norms, slack_weights
 
     G = np.array([[3.0, -5.0], [0.0, 0.0], [1e-310, 0.0], [1e-200, 1e-201], [8e7, 1.0]])
     h = np.array([1.0, 1.0, 1.0, 1e250, -6e7])
-    weights = slack_weights(G, h)
+    weights = slack_weights(row_norms(G), h)
     assert np.array_equal(np.frexp(weights)[0], np.full(5, 0.5))  # powers of 2: exact
     assert weights[1] == 1.0  # a zero row
     assert weights[3] == 1.0  # h / w would leave the float range
     norms = np.abs(G).max(axis=1) / weights
     for i in (0, 4):
         assert 0.5 <= norms[i] < 1.0
-    assert np.array_equal(slack_weights(spa.csr_matrix(G), h), weights)
+    assert np.array_equal(slack_weights(row_norms(spa.csr_matrix(G)), h), weights)
 
 
 def test_a_zero_row_of_G_with_h_below_zero_is_infeasible_at_once():
