@@ -27,7 +27,7 @@ from ._alm import solve_alm
 from ._box import Partition
 from ._deadline import OutOfTime, deadline
 from ._dual_active_set import solve_dual_active_set
-from ._inequalities import lift_point, original_kkt, row_multipliers
+from ._inequalities import lift_matrix, lift_point, original_kkt, row_multipliers
 from ._interior import solve_interior
 from ._kkt import SPARSE_MIN_ROWS
 from ._proximal import alm_first, polish_seed, solve_proximal
@@ -66,6 +66,7 @@ ORIGINAL_TOL = 1e-9
 # scaled 1e+-8 (40 -> 15 not found, 3 wrong -> 0) and hurt variables scaled
 # 1e+-4 (1 -> 17 not found), which unit weights then solve.
 RETRIED = ("stalled", "max_iter", INACCURATE)
+CERTIFIED = ("primal_infeasible", "dual_infeasible")
 
 
 def partition_solve_problem(
@@ -175,7 +176,8 @@ def solve_with_curvature(
             problem, unit, options, _seed(unit, initvals, active_set), initvals, settings,
             build_start,
         )  # fmt: skip
-        if again.found:
+        # An answer, or a certificate (which the paths verify), over a stall.
+        if again.found or again.extras["status"] in CERTIFIED:
             again.extras["safeguards"] = [*again.extras["safeguards"], "unit_slack_weights"]
             solution = again
     solution.build_time = solve_start - build_start
@@ -222,7 +224,7 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
     diagonal P (the muscle problems) goes to the dual iteration at once.
     """
     if qp.ineq is not None:
-        refuted = _zero_row_refuted(qp.ineq, qp.m, options.eps_abs)
+        refuted = _zero_row_refuted(qp.ineq, qp.m, options)
         if refuted is not None:
             return refuted, {}
     if qp.nonconvexity:
@@ -238,7 +240,7 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
         found = None if qp.ineq is None else solve_dual_active_set(qp, options.tol)
         if found is not None:
             return found, {}
-        found = solve_interior(qp, options)
+        found = solve_interior(qp, options) or _interior_with_unit_weights(qp, options)
         if found is not None:
             return found, {"proximal_iterations": 0, "rho": 0.0}
     if qp.singular:
@@ -250,8 +252,46 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
     return _solve_definite(qp, options, seed, interior=not interior_first), {}
 
 
-def _zero_row_refuted(ineq, m: int, eps_abs: float) -> Result | None:
-    """primal_infeasible at once when a zero row of G has h < -eps_abs (0 <= h fails).
+def _interior_with_unit_weights(qp: BoxQP, options: Settings) -> Result | None:
+    """The interior point method on the lifting with unit slack weights, in qp's slacks.
+
+    With G, where it fails on the weighed slacks: before the proximal loop,
+    whose steps can take seconds where this takes milliseconds (a review's
+    21-variable problem with 37 sparse rows of G, rows 1e+-10: 10 s to
+    max_iter, where the unit weights' interior point method finds the ray in
+    10 ms). The slack of row i is w_i times the weighed one: an answer's and
+    a ray's slack entries are divided by w (the ray renormalised); a Farkas
+    vector is over the same rows.
+    """
+    ineq = qp.ineq
+    if ineq is None or (ineq.weights == 1.0).all():
+        return None
+    k, n = ineq.kept.size, ineq.n
+    ones = np.ones(k)
+    unit = dataclasses.replace(
+        qp,
+        A=lift_matrix(qp.A[: qp.m - k, :n], ineq.rows, n, ones),
+        ineq=dataclasses.replace(ineq, weights=ones),
+    )
+    found = solve_interior(unit, options)
+    if found is None:
+        return None
+    safeguards = [*found.safeguards, "unit_slack_weights"]
+    if found.status == "dual_infeasible":
+        ray = found.certificate.copy()
+        ray[n:] /= ineq.weights
+        ray /= np.abs(ray).max()
+        return dataclasses.replace(found, certificate=ray, safeguards=safeguards)
+    if found.x is None:
+        return dataclasses.replace(found, safeguards=safeguards)
+    x = found.x.copy()
+    x[n:] /= ineq.weights
+    return dataclasses.replace(found, x=x, products=None, safeguards=safeguards)
+
+
+def _zero_row_refuted(ineq, m: int, options: Settings) -> Result | None:
+    """primal_infeasible at once when a zero row of G has h below what the rows' tolerance
+    forgives, -(eps_abs + tol max(1, |h|)): 0 <= h fails.
 
     The iterations find it too, but slowly: a review's problem with 107 rows
     of G took 2.7-9 s to report it. The certificate is that row's unit vector
@@ -259,7 +299,11 @@ def _zero_row_refuted(ineq, m: int, eps_abs: float) -> Result | None:
     """
     if not ineq.empty.any():
         return None
-    refuted = np.flatnonzero(ineq.empty & (ineq.h[ineq.kept] < -eps_abs))
+    h = ineq.h[ineq.kept]
+    # A violation within the tolerance is an answer (h = -1e-12: the paths,
+    # Clarabel and PIQP all return one, a review).
+    forgiven = options.eps_abs + options.tol * np.maximum(1.0, np.abs(h))
+    refuted = np.flatnonzero(ineq.empty & (h < -forgiven))
     if not refuted.size:
         return None
     certificate = np.zeros(m)

@@ -341,9 +341,14 @@ def test_a_zero_row_of_G_with_h_below_zero_is_infeasible_at_once():
     assert solution.extras["safeguards"] == ["zero_row"]
     w = solution.extras["certificate"]
     assert w.shape == (5 + p,) and w[5 + 7] == 1.0 and np.abs(w).sum() == 1.0
-    # Within eps_abs the row is met (0 <= h + eps_abs): the problem is solved.
-    h[7] = -1e-13
-    assert solve(qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h), eps_abs=1e-12).found
+    # Within the rows' tolerance the row is met: the problem is solved.
+    h[7] = -1e-12
+    assert solve(qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h)).found
+    # Beyond it, with eps_abs covering it, the iterations decide (they find
+    # it infeasible too: eps_abs widens the equality rows, not s >= 0).
+    h[7] = -1e-9
+    widened = solve(qpsolvers.Problem(np.eye(n), np.ones(n), G=G, h=h), eps_abs=1e-8)
+    assert widened.extras["safeguards"] != ["zero_row"]
 
 
 def test_a_problem_with_G_that_the_weighed_slacks_do_not_solve_is_solved_with_unit_weights(
