@@ -168,10 +168,15 @@ def test_a_degenerate_vertex_is_polished_to_rounding():
     # CVXQP1_M: A_F has rank 495 for 500 rows at the solution, and |y| reaches
     # 2e5, so the gap is the primal residual times 2e5. Refinement with a
     # regularisation of 1e-8 (of max |K|) gained 0.85 a step and stopped at
-    # 1.4e-12 (a gap of 1.3e-7); 1e-12 reaches rounding in four steps.
+    # 1.4e-12 (a gap of 1.3e-7, 6e-14 of its terms of 2e6); 1e-12 reaches
+    # rounding in four steps. Rounding is measured against the terms: the
+    # absolute gap is 2-3 units in the last place of 2e6, 0.7e-9 with two
+    # BLAS threads and 1.17e-9 with one (an absolute 1e-9 failed on one core).
     sol = _solve_maros("CVXQP1_M")
+    kkt = sol.extras["kkt"]
     assert sol.primal_residual() <= 1e-14
-    assert max(sol.dual_residual(), sol.duality_gap()) <= 1e-9
+    assert max(kkt["dual_residual_rel"], kkt["duality_gap_rel"]) <= 5e-15
+    assert np.isclose(kkt["duality_gap"], sol.duality_gap(), rtol=0.5, atol=1e-12)
 
 
 def _dense_convex_problem(seed: int, n: int = 30, m: int = 8):
