@@ -412,14 +412,12 @@ def normalize(
     lb=None,
     ub=None,
     curvature: tuple | None = None,
-    weighed_slacks: bool = True,
 ) -> BoxQP:
     """Check the arguments of a QP and return its canonical form.
 
     ``curvature`` is ``(qp.diag, qp.P, qp.singular, qp.nonconvexity)`` of an earlier result for
     the very same P: the analysis of P (an O(n^2) scan when it is dense) is
-    then skipped. With ``weighed_slacks`` False the slacks of G's rows have
-    unit weights (``_inequalities``).
+    then skipped.
 
     Raises
     ------
@@ -468,7 +466,7 @@ def normalize(
             A = A.toarray()
     given = (lb is not None, ub is not None)
     qp = BoxQP(diag, dense, q, A, b, lb_, ub_, *given, singular, nonconvexity=nonconvexity)
-    return qp if G is None else _lift(qp, G, h, weighed_slacks)
+    return qp if G is None else _lift(qp, G, h)
 
 
 def check_settings(settings: dict) -> None:
@@ -525,8 +523,8 @@ def _check_vectors(q, A, b, lb, ub) -> None:
         raise ValueError(f"lb > ub at index {i} ({lb[i]} > {ub[i]})")
 
 
-def _lift(qp: BoxQP, G, h, weighed: bool) -> BoxQP:
-    """The problem in (x, s) with G x + s = h, s >= 0 (rows with h = +inf dropped)."""
+def _lift(qp: BoxQP, G, h) -> BoxQP:
+    """The problem in (x, s) with G x + W s = h, s >= 0 (rows with h = +inf dropped)."""
     n = qp.n
     G = _as_matrix(G, "G", (None, n))
     h = _as_vector(h, "h", G.shape[0])
@@ -539,7 +537,7 @@ def _lift(qp: BoxQP, G, h, weighed: bool) -> BoxQP:
     diag, dense = lift_curvature(qp.diag, qp.P, p)
     rows = G[kept]
     norms = row_norms(rows)
-    weights = slack_weights(norms, h[kept]) if weighed else np.ones(p)
+    weights = slack_weights(norms, h[kept])
     return BoxQP(
         diag,
         dense,

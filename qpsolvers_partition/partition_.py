@@ -164,14 +164,9 @@ def solve_with_curvature(
     solve_start = time.perf_counter()
     solution = _attempt(problem, qp, options, seed, initvals, settings, build_start)
     budget = settings.get("max_iter", BUDGET_MIN_ITER) < BUDGET_MIN_ITER
-    if (
-        qp.ineq is not None
-        and solution.extras["status"] in RETRIED
-        and (qp.ineq.weights != 1.0).any()
-        and not budget
-    ):
+    unit = _with_unit_weights(qp) if solution.extras["status"] in RETRIED and not budget else None
+    if unit is not None:
         # The slacks with unit weights, a second opinion (see _inequalities).
-        unit = normalize(*problem.unpack(), weighed_slacks=False)
         again = _attempt(
             problem, unit, options, _seed(unit, initvals, active_set), initvals, settings,
             build_start,
@@ -252,6 +247,20 @@ def _solve(qp: BoxQP, options: Settings, seed, initvals, settings: dict) -> tupl
     return _solve_definite(qp, options, seed, interior=not interior_first), {}
 
 
+def _with_unit_weights(qp: BoxQP) -> BoxQP | None:
+    """The problem lifted with unit slack weights, or None (no G, or every weight 1)."""
+    ineq = qp.ineq
+    if ineq is None or (ineq.weights == 1.0).all():
+        return None
+    k, n = ineq.kept.size, ineq.n
+    ones = np.ones(k)
+    return dataclasses.replace(
+        qp,
+        A=lift_matrix(qp.A[: qp.m - k, :n], ineq.rows, n, ones),
+        ineq=dataclasses.replace(ineq, weights=ones),
+    )
+
+
 def _interior_with_unit_weights(qp: BoxQP, options: Settings) -> Result | None:
     """The interior point method on the lifting with unit slack weights, in qp's slacks.
 
@@ -263,19 +272,11 @@ def _interior_with_unit_weights(qp: BoxQP, options: Settings) -> Result | None:
     a ray's slack entries are divided by w (the ray renormalised); a Farkas
     vector is over the same rows.
     """
-    ineq = qp.ineq
-    if ineq is None or (ineq.weights == 1.0).all():
-        return None
-    k, n = ineq.kept.size, ineq.n
-    ones = np.ones(k)
-    unit = dataclasses.replace(
-        qp,
-        A=lift_matrix(qp.A[: qp.m - k, :n], ineq.rows, n, ones),
-        ineq=dataclasses.replace(ineq, weights=ones),
-    )
-    found = solve_interior(unit, options)
+    unit = _with_unit_weights(qp)
+    found = None if unit is None else solve_interior(unit, options)
     if found is None:
         return None
+    ineq, n = qp.ineq, qp.ineq.n
     safeguards = [*found.safeguards, "unit_slack_weights"]
     if found.status == "dual_infeasible":
         ray = found.certificate.copy()
